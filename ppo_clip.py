@@ -1,0 +1,805 @@
+"""PPO-Clip with a time-dependent clipping range ε_t, in one file.
+
+    L(θ) = E[ min( r·Â, clip(r, 1 − ε_k, 1 + ε_k)·Â ) ],     r = π_θ(a|s) / π_θold(a|s)          (SPEC §2)
+
+ε_k is held fixed during update k and recomputed before it by one of five strategies (schedules.py): constant,
+linear, exponential, zshape, movavg. The surrogate itself is `clipped_surrogate()` in section 4.
+
+The file reads top to bottom:
+    1. arguments        the study's settings per task (envs.py) as defaults, each with its own flag
+    2. networks         separate policy and value MLPs; categorical or diagonal-Gaussian action head
+    3. rollout          n_envs × n_steps transitions from a SAME_STEP vector env, with truncation bootstrapping
+    4. advantages       GAE(γ, λ)
+    5. update           K epochs of minibatch Adam on −L + c_v·MSE − c_e·entropy, with ε_k from the schedule
+    6. logging          TensorBoard, episodes.csv, a progress bar
+    7. run directory    config.json, atomic checkpoints, resume, Ctrl-C, evaluation
+
+Train CartPole with the study's settings:  python ppo_clip.py
+Another task and strategy:                 python ppo_clip.py --env-id Acrobot-v1 --clip-schedule zshape --seed 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import signal
+import sys
+import time
+from collections import deque
+from importlib import metadata
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import envs as env_lib
+from schedules import SCHEDULES, make_clip_schedule
+
+CHECKPOINT_FORMAT = "ppo_clip/1"
+
+
+# ==============================================================================================================
+# 1. Arguments
+# ==============================================================================================================
+
+# Settings that define a run (they go into config.json and a resumed run keeps them). Those not listed here come
+# from the task's study settings, envs.task_settings().
+RUN_DEFAULTS = {
+    "env_id": "CartPole-v1",
+    "clip_schedule": "constant",
+    "clip_end": None,  # resolved per strategy: schedules.default_clip_end()
+    "clip_alpha": 0.99,
+    "clip_window": 5,
+    "clip_lower": 0.1,
+    "clip_upper": None,  # resolved to --clip-init
+    "seed": 1,
+}
+RUN_KEYS = tuple(RUN_DEFAULTS) + tuple(env_lib.DEFAULT_SETTINGS)
+
+
+class UsageError(Exception):
+    """A bad input: reported as one line naming the flag or file, before anything on disk is touched."""
+
+
+class Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(message)
+
+
+def number(kind, low=None, high=None, low_open=False):
+    """An argparse type for an int or float in a range; ints accept 1e6 and 100_000."""
+
+    def parse(text):
+        try:
+            value = float(text.replace("_", ""))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if kind is int:
+            if value != int(value):
+                raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+            value = int(value)
+        if low is not None and (value < low or (low_open and value == low)):
+            raise argparse.ArgumentTypeError(f"must be {'>' if low_open else '>='} {low}, got {text!r}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be <= {high}, got {text!r}")
+        return value
+
+    return parse
+
+
+def layer_sizes(text):
+    try:
+        sizes = tuple(int(size) for size in text.split(","))
+    except ValueError:
+        sizes = ()
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive layer sizes such as 64,64, got {text!r}")
+    return sizes
+
+
+def study_table() -> str:
+    keys = ("total_timesteps", "num_envs", "num_steps", "minibatch_size", "update_epochs", "gamma", "gae_lambda",
+            "learning_rate", "lr_schedule", "clip_init")
+    rows = [f"  {'task':<25}" + " ".join(f"{key.split('_')[0][:8]:>8}" for key in keys)]
+    for env_id in env_lib.STUDY_SETTINGS:
+        settings = env_lib.task_settings(env_id)
+        rows.append(f"  {env_id:<25}" + " ".join(f"{settings[key]:>8g}" if not isinstance(settings[key], str)
+                                                 else f"{settings[key]:>8}" for key in keys))
+    return "\n".join(rows)
+
+
+def build_parser() -> Parser:
+    task = "(default: the study's value for --env-id)"
+    parser = Parser(
+        prog="ppo_clip.py",
+        description="PPO-Clip with a time-dependent clipping range. Flags marked 'the study's value' default to the "
+        "task's settings in the study (SPEC §5, envs.py), listed below.",
+        epilog="The study's settings (columns: total timesteps, envs, steps per env per rollout, minibatch, epochs, "
+        "gamma, GAE lambda, learning rate and its schedule, initial clip range):\n" + study_table()
+        + "\nNormalisation: Acrobot, BipedalWalker and the PyBullet tasks. PyBullet: time feature, 256,256 ReLU nets, "
+        "log-std init -2, no orthogonal init. Entropy coefficient: LunarLander 0.01, BipedalWalker 0.001.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    run = parser.add_argument_group("task and clipping strategy")
+    run.add_argument("--env-id", help="gymnasium id; the study's tasks get its settings (default: CartPole-v1)")
+    run.add_argument("--clip-schedule", choices=SCHEDULES, help="how ε changes during training (default: constant)")
+    run.add_argument("--clip-init", type=number(float, 0, low_open=True), help=f"initial clip range ε0 {task}")
+    run.add_argument("--clip-end", type=number(float, 0),
+                     help="final clip range ε_end of linear, exponential, zshape (default: 0; zshape 0.1)")
+    run.add_argument("--clip-alpha", type=number(float, 0, 1, low_open=True),
+                     help="exponential: decay factor α per 1%% of training, in (0, 1] (default: 0.99)")
+    run.add_argument("--clip-window", type=number(int, 1), help="movavg: window length n (default: 5)")
+    run.add_argument("--clip-lower", type=number(float, 0), help="movavg: lower bound ε_lb (default: 0.1)")
+    run.add_argument("--clip-upper", type=number(float, 0), help="movavg: upper bound ε_ub (default: --clip-init)")
+    run.add_argument("--seed", type=number(int, 0), help="seeds torch and the environments (default: 1)")
+
+    ppo = parser.add_argument_group("PPO hyperparameters")
+    ppo.add_argument("--total-timesteps", type=number(int, 1), help=f"budget T in env steps, all envs {task}")
+    ppo.add_argument("--num-envs", type=number(int, 1), help=f"parallel environments {task}")
+    ppo.add_argument("--num-steps", type=number(int, 1), help=f"steps per env per rollout {task}")
+    ppo.add_argument("--minibatch-size", type=number(int, 1), help=f"samples per gradient step {task}")
+    ppo.add_argument("--update-epochs", type=number(int, 1), help=f"epochs K over each rollout {task}")
+    ppo.add_argument("--learning-rate", type=number(float, 0, low_open=True), help=f"Adam step size {task}")
+    ppo.add_argument("--lr-schedule", choices=("constant", "linear"),
+                     help=f"linear: decays to 0 with the same progress t/T as ε {task}")
+    ppo.add_argument("--gamma", type=number(float, 0, 1), help=f"discount γ {task}")
+    ppo.add_argument("--gae-lambda", type=number(float, 0, 1), help=f"GAE λ {task}")
+    ppo.add_argument("--ent-coef", type=number(float, 0), help=f"entropy bonus coefficient {task}")
+    ppo.add_argument("--vf-coef", type=number(float, 0), help=f"value loss coefficient {task}")
+    ppo.add_argument("--max-grad-norm", type=number(float, 0, low_open=True), help=f"global gradient-norm clip {task}")
+
+    model = parser.add_argument_group("networks and observations")
+    model.add_argument("--net-arch", type=layer_sizes, help=f"hidden layers of the policy and value MLPs {task}")
+    model.add_argument("--activation", choices=("tanh", "relu"), help=f"hidden activation {task}")
+    model.add_argument("--ortho-init", action=argparse.BooleanOptionalAction, help=f"orthogonal initialisation {task}")
+    model.add_argument("--log-std-init", type=float, help=f"initial log std of Gaussian actions {task}")
+    model.add_argument("--normalize", action=argparse.BooleanOptionalAction,
+                       help=f"running observation normalisation and reward scaling {task}")
+    model.add_argument("--time-feature", action=argparse.BooleanOptionalAction,
+                       help=f"append the remaining-time feature 1 - k/K to observations {task}")
+
+    io = parser.add_argument_group("run directory, evaluation, hardware")
+    io.add_argument("--run-dir", type=Path, help="where the run is written (default: runs/ENV__SCHEDULE__SEED)")
+    io.add_argument("--resume", action="store_true", help="continue the interrupted run in --run-dir")
+    io.add_argument("--overwrite", action="store_true", help="replace a run already in --run-dir")
+    io.add_argument("--checkpoint-interval", type=number(float, 0), default=300.0,
+                    help="seconds between checkpoints; 0 writes one every iteration (default: 300)")
+    io.add_argument("--eval-episodes", type=number(int, 0), default=10,
+                    help="episodes of the deterministic policy after training; 0 skips it (default: 10)")
+    io.add_argument("--checkpoint", type=Path, help="with --eval-only: the checkpoint to evaluate")
+    io.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit, without training")
+    io.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N or auto (default: cpu, "
+                    "the fastest for these small networks)")
+    io.add_argument("--torch-threads", type=number(int, 1), default=1, help="torch CPU threads (default: 1)")
+    io.add_argument("--vector-env", choices=("sync", "async"), default="sync",
+                    help="step the envs in this process or one process each (default: sync)")
+    io.add_argument("--progress", action=argparse.BooleanOptionalAction,
+                    help="show a progress bar (default: when stderr is a terminal)")
+    return parser
+
+
+def resolve_config(args: argparse.Namespace) -> dict:
+    """The run's settings: given flags over the task's study settings over the defaults. Validates them."""
+    given = {key: getattr(args, key) for key in RUN_KEYS if getattr(args, key) is not None}
+    try:
+        env_id = env_lib.resolve_env_id(given.get("env_id", RUN_DEFAULTS["env_id"]))
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    config = {**RUN_DEFAULTS, **env_lib.task_settings(env_id), **given, "env_id": env_id}
+    try:
+        schedule = make_clip_schedule(config["clip_schedule"], config["clip_init"], config["clip_end"],
+                                      config["clip_alpha"], config["clip_window"], config["clip_lower"],
+                                      config["clip_upper"])
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    config["clip_end"] = getattr(schedule, "clip_end", config["clip_end"])
+    config["clip_upper"] = getattr(schedule, "upper", config["clip_upper"])
+    config["net_arch"] = list(config["net_arch"])
+    batch_size = config["num_envs"] * config["num_steps"]
+    if config["minibatch_size"] > batch_size:
+        raise UsageError(f"--minibatch-size {config['minibatch_size']} is larger than the batch --num-envs × "
+                         f"--num-steps = {batch_size}; it must be at most {batch_size}")
+    if batch_size % config["minibatch_size"]:
+        raise UsageError(f"--minibatch-size {config['minibatch_size']} does not divide the batch --num-envs × "
+                         f"--num-steps = {batch_size}; divisors near it: "
+                         f"{', '.join(map(str, nearby_divisors(batch_size, config['minibatch_size'])))}")
+    probe = gym.make(env_id)
+    try:
+        env_lib.check_spaces(probe.observation_space, probe.action_space, env_id)
+    except ValueError as error:
+        raise UsageError(str(error)) from None
+    finally:
+        probe.close()
+    return config
+
+
+def nearby_divisors(n: int, near: int) -> list[int]:
+    divisors = [d for d in range(1, n + 1) if n % d == 0]
+    return sorted(sorted(divisors, key=lambda d: abs(d - near))[:3])
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise UsageError(f"--device {name!r} is not a torch device; use cpu, cuda, cuda:N or auto") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UsageError(f"--device {name}: CUDA is not available here; use cpu or auto")
+    return device
+
+
+# ==============================================================================================================
+# 2. Networks: separate policy and value MLPs, and a swappable action head
+# ==============================================================================================================
+
+
+def layer_init(layer: nn.Linear, gain: float, ortho_init: bool) -> nn.Linear:
+    """Orthogonal weights with the given gain and zero bias (SB3 / CleanRL), or torch's default init."""
+    if ortho_init:
+        nn.init.orthogonal_(layer.weight, gain)
+        nn.init.zeros_(layer.bias)
+    return layer
+
+
+def mlp(in_dim: int, hidden: list[int], activation: str, ortho_init: bool) -> nn.Sequential:
+    """Hidden layers only; the heads that read the last layer's features are separate modules."""
+    act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
+    layers, last = [], in_dim
+    for size in hidden:
+        layers += [layer_init(nn.Linear(last, size), np.sqrt(2), ortho_init), act()]
+        last = size
+    return nn.Sequential(*layers)
+
+
+class CategoricalHead(nn.Module):
+    """Discrete actions: π(·|s) = Categorical(softmax(W·z + b))."""
+
+    def __init__(self, latent_dim: int, num_actions: int, ortho_init: bool):
+        super().__init__()
+        self.logits = layer_init(nn.Linear(latent_dim, num_actions), 0.01, ortho_init)
+
+    def forward(self, latent):
+        return torch.distributions.Categorical(logits=self.logits(latent), validate_args=False)
+
+
+class DiagGaussianHead(nn.Module):
+    """Continuous actions: π(·|s) = N(μ(s), diag(σ²)) with a state-independent learned log σ (init log_std_init)."""
+
+    def __init__(self, latent_dim: int, action_dim: int, ortho_init: bool, log_std_init: float):
+        super().__init__()
+        self.mean = layer_init(nn.Linear(latent_dim, action_dim), 0.01, ortho_init)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
+
+    def forward(self, latent):
+        mean = self.mean(latent)
+        normal = torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
+        return torch.distributions.Independent(normal, 1, validate_args=False)  # log-prob and entropy sum over dims
+
+
+class ActorCritic(nn.Module):
+    """π_θ(a|s) and V_φ(s), each with its own MLP (no shared layers, as in SB3's PPO for vector observations)."""
+
+    def __init__(self, observation_space, action_space, net_arch, activation, ortho_init, log_std_init):
+        super().__init__()
+        obs_dim, latent_dim = observation_space.shape[0], net_arch[-1]
+        self.policy_net = mlp(obs_dim, net_arch, activation, ortho_init)
+        self.value_net = mlp(obs_dim, net_arch, activation, ortho_init)
+        self.value_head = layer_init(nn.Linear(latent_dim, 1), 1.0, ortho_init)
+        if isinstance(action_space, gym.spaces.Discrete):
+            self.action_head = CategoricalHead(latent_dim, int(action_space.n), ortho_init)
+        else:
+            self.action_head = DiagGaussianHead(latent_dim, action_space.shape[0], ortho_init, log_std_init)
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.value_head(self.value_net(obs)).squeeze(-1)
+
+    def distribution(self, obs: torch.Tensor) -> torch.distributions.Distribution:
+        return self.action_head(self.policy_net(obs))
+
+
+def make_agent(config: dict, envs, device: torch.device) -> ActorCritic:
+    return ActorCritic(envs.single_observation_space, envs.single_action_space, config["net_arch"],
+                       config["activation"], config["ortho_init"], config["log_std_init"]).to(device)
+
+
+def env_actions(actions: torch.Tensor, action_space: gym.Space) -> np.ndarray:
+    """What the env receives: Gaussian samples are clipped to the bounds here, and stored unclipped."""
+    actions = actions.cpu().numpy()
+    if isinstance(action_space, gym.spaces.Box):
+        return np.clip(actions, action_space.low, action_space.high)
+    return actions
+
+
+# ==============================================================================================================
+# 3. Rollout
+# ==============================================================================================================
+
+
+class RolloutBuffer:
+    """One rollout, every tensor of shape (num_steps, num_envs, ...).
+
+    `final_values[t, i]` is V(final obs) where env i's episode was truncated (time limit) at step t, and 0 elsewhere:
+    a truncated episode did not end, so its return is bootstrapped; a terminated one is worth 0 after its end.
+    """
+
+    def __init__(self, num_steps, num_envs, observation_space, action_space, device):
+        def zeros(*shape, dtype=torch.float32):
+            return torch.zeros((num_steps, num_envs, *shape), dtype=dtype, device=device)
+
+        discrete = isinstance(action_space, gym.spaces.Discrete)
+        self.obs = zeros(*observation_space.shape)
+        self.actions = zeros(dtype=torch.long) if discrete else zeros(*action_space.shape)
+        self.logprobs = zeros()
+        self.rewards = zeros()
+        self.dones = zeros()
+        self.values = zeros()
+        self.final_values = zeros()
+        self.last_values = torch.zeros(num_envs, device=device)  # V(s) of the observation after the last step
+
+
+def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, global_step: int, device):
+    """Fill `buffer` with num_steps steps of every env. Returns the next observation and the finished episodes.
+
+    With SAME_STEP autoreset every step is a real transition: the observation returned for an env whose episode
+    just ended is already the first of its next episode, and the ended episode's last observation is in
+    infos["final_obs"]. Episodes are (global_step at their end, raw return, length).
+    """
+    num_steps, num_envs = buffer.rewards.shape
+    episodes = []
+    for step in range(num_steps):
+        global_step += num_envs
+        with torch.no_grad():
+            dist = agent.distribution(next_obs)
+            actions = dist.sample()
+            buffer.obs[step] = next_obs
+            buffer.actions[step] = actions
+            buffer.logprobs[step] = dist.log_prob(actions)
+            buffer.values[step] = agent.value(next_obs)
+
+        obs, rewards, terminations, truncations, infos = envs.step(env_actions(actions, envs.single_action_space))
+        buffer.rewards[step] = torch.as_tensor(rewards, dtype=torch.float32, device=device)
+        buffer.dones[step] = torch.as_tensor(terminations | truncations, dtype=torch.float32, device=device)
+        buffer.final_values[step] = 0.0
+        truncated = np.flatnonzero(truncations & ~terminations)  # a termination wins when both are set
+        if len(truncated):
+            final_obs = torch.as_tensor(np.stack(infos["final_obs"][truncated]), dtype=torch.float32, device=device)
+            with torch.no_grad():
+                buffer.final_values[step, truncated] = agent.value(final_obs)
+        episodes += [(global_step, ret, length) for _, ret, length in env_lib.finished_episodes(infos)]
+        next_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+
+    with torch.no_grad():
+        buffer.last_values[:] = agent.value(next_obs)
+    return next_obs, episodes
+
+
+# ==============================================================================================================
+# 4. Advantages: GAE(γ, λ), and the clipped surrogate with ε_t
+# ==============================================================================================================
+
+
+def compute_gae(rewards, values, next_values, dones, gamma: float, gae_lambda: float):
+    """Generalised advantage estimation (Schulman et al. 2016), over tensors of shape (num_steps, num_envs).
+
+        δ_t = r_t + γ·V(s_{t+1}) − V(s_t)                 next_values[t] = V(s_{t+1}), the true next state's value
+        Â_t = δ_t + γλ·(1 − done_t)·Â_{t+1}               an episode end stops the sum
+        returns_t = Â_t + V(s_t)                          the value targets (TD(λ) returns)
+    """
+    advantages = torch.zeros_like(rewards)
+    next_advantage = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + gamma * next_values[t] - values[t]
+        next_advantage = delta + gamma * gae_lambda * (1.0 - dones[t]) * next_advantage
+        advantages[t] = next_advantage
+    return advantages, advantages + values
+
+
+def bootstrap_values(buffer: RolloutBuffer) -> torch.Tensor:
+    """V(s_{t+1}) for every step: the next step's value within an episode, V(final obs) after a truncation,
+    0 after a termination (`final_values` holds both), and the value after the rollout for its last step."""
+    following = torch.cat([buffer.values[1:], buffer.last_values.unsqueeze(0)])
+    return torch.where(buffer.dones.bool(), buffer.final_values, following)
+
+
+def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_range: float) -> torch.Tensor:
+    """The PPO-Clip objective per sample, with this update's ε_t (SPEC §2):
+
+        min( r·Â, clip(r, 1 − ε_t, 1 + ε_t)·Â )
+
+    The min makes it a pessimistic bound: once r has moved past 1 ± ε_t in the direction that Â rewards, the
+    clipped term is the smaller one and its gradient is zero, so the update stops pushing r further.
+    """
+    return torch.min(ratio * advantages, torch.clamp(ratio, 1.0 - clip_range, 1.0 + clip_range) * advantages)
+
+
+# ==============================================================================================================
+# 5. Update
+# ==============================================================================================================
+
+
+def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, config: dict) -> dict:
+    """K epochs over shuffled minibatches of size M minimising  −L(θ) + c_v·MSE(V, returns) − c_e·entropy.
+
+    Returns the losses averaged over all minibatches, and `ratio_deviation`: mean |r − 1| (before clipping) over
+    the last epoch, the size of the policy change that the movavg strategy feeds on.
+    """
+    obs = buffer.obs.flatten(0, 1)
+    actions = buffer.actions.flatten(0, 1)
+    old_logprobs = buffer.logprobs.flatten(0, 1)
+    advantages, returns = advantages.flatten(), returns.flatten()
+    batch_size, minibatch_size = len(obs), config["minibatch_size"]
+
+    totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+    for epoch in range(config["update_epochs"]):
+        ratio_deviation = 0.0
+        for indices in torch.randperm(batch_size, device=obs.device).split(minibatch_size):
+            dist = agent.distribution(obs[indices])
+            log_ratio = dist.log_prob(actions[indices]) - old_logprobs[indices]
+            ratio = log_ratio.exp()
+            minibatch_advantages = advantages[indices]
+            minibatch_advantages = (minibatch_advantages - minibatch_advantages.mean()) / (minibatch_advantages.std() + 1e-8)
+
+            policy_loss = -clipped_surrogate(ratio, minibatch_advantages, clip_range).mean()
+            value_loss = F.mse_loss(agent.value(obs[indices]), returns[indices])
+            entropy = dist.entropy().mean()
+            loss = policy_loss + config["vf_coef"] * value_loss - config["ent_coef"] * entropy
+
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), config["max_grad_norm"])
+            optimizer.step()
+
+            with torch.no_grad():
+                deviation = (ratio - 1.0).abs()
+                ratio_deviation += deviation.sum().item()
+                totals["policy_loss"] += policy_loss.item()
+                totals["value_loss"] += value_loss.item()
+                totals["entropy"] += entropy.item()
+                totals["approx_kl"] += ((ratio - 1.0) - log_ratio).mean().item()  # KL(old‖new) estimator k3
+                totals["clipfrac"] += (deviation > clip_range).float().mean().item()
+    num_minibatches = config["update_epochs"] * (batch_size // minibatch_size)
+    stats = {key: total / num_minibatches for key, total in totals.items()}
+    stats["ratio_deviation"] = ratio_deviation / batch_size
+    return stats
+
+
+def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
+    """1 − Var(target − predicted) / Var(target): 1 is a perfect critic, 0 no better than a constant."""
+    target_var = target.var().item()
+    return float("nan") if target_var == 0 else 1.0 - (target - predicted).var().item() / target_var
+
+
+# ==============================================================================================================
+# 6. Training loop and logging
+# ==============================================================================================================
+
+
+def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: dict | None = None) -> dict:
+    """Train (or continue, given a checkpoint) and write the run directory. Returns the final checkpoint."""
+    device = resolve_device(options.device)
+    torch.set_num_threads(options.torch_threads)
+    torch.manual_seed(config["seed"])
+    batch_size = config["num_envs"] * config["num_steps"]
+    total_timesteps = config["total_timesteps"]
+    num_iterations = -(-total_timesteps // batch_size)  # at least T steps, as Stable-Baselines3
+
+    env_state = checkpoint_env_state(checkpoint)
+    envs = env_lib.make_vec_env(config["env_id"], config["num_envs"], config["time_feature"], config["normalize"],
+                                config["gamma"], options.vector_env, env_state)
+    agent = make_agent(config, envs, device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5)
+    schedule = make_clip_schedule(config["clip_schedule"], config["clip_init"], config["clip_end"],
+                                  config["clip_alpha"], config["clip_window"], config["clip_lower"],
+                                  config["clip_upper"])
+    global_step, iteration = 0, 0
+    if checkpoint is None:
+        obs, _ = envs.reset(seed=config["seed"])
+        next_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+    else:
+        agent.load_state_dict(checkpoint["agent"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        schedule.load_state_dict(checkpoint["schedule"])
+        torch.set_rng_state(checkpoint["torch_rng"])
+        global_step, iteration = checkpoint["global_step"], checkpoint["iteration"]
+        if env_state is not None:  # the envs continue their episodes exactly where they were
+            next_obs = checkpoint["next_obs"].to(device)
+        else:  # the envs could not be saved: new episodes, seeded from the run's seed and the step
+            obs, _ = envs.reset(seed=config["seed"] + global_step)
+            next_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        if config["normalize"]:
+            envs.load_state_dict(checkpoint["normalization"])
+            if env_state is None:
+                envs.returns[:] = 0.0
+
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint else None)
+    if checkpoint is None:
+        writer.add_text("hyperparameters", "|setting|value|\n|-|-|\n" + "\n".join(
+            f"|{key}|{value}|" for key, value in config.items()))
+    episodes_file, episodes_csv, earlier_returns = open_episodes_csv(run_dir / "episodes.csv", global_step)
+    recent_returns = deque(earlier_returns, maxlen=100)
+    buffer = RolloutBuffer(config["num_steps"], config["num_envs"], envs.single_observation_space,
+                           envs.single_action_space, device)
+
+    def save(finished: bool) -> dict:
+        state = {
+            "format": CHECKPOINT_FORMAT, "config": config, "finished": finished,
+            "global_step": global_step, "iteration": iteration,
+            "agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
+            "normalization": envs.state_dict() if config["normalize"] else None,
+            "torch_rng": torch.get_rng_state(), "next_obs": next_obs.cpu(),
+            "env_state": pack_bytes(env_lib.env_state(envs)),
+        }
+        episodes_file.flush()
+        save_checkpoint(state, run_dir / "checkpoint.pt")
+        return state
+
+    progress = tqdm(total=num_iterations * batch_size, initial=global_step, unit="step", unit_scale=True,
+                    dynamic_ncols=True, disable=not options.progress, desc=config["env_id"])
+    stop = StopRequest()
+    start_time, start_step, last_save = time.time(), global_step, time.time()
+    state = None
+    try:
+        while iteration < num_iterations:
+            iteration += 1
+            next_obs, episodes = collect_rollout(envs, agent, buffer, next_obs, global_step, device)
+            global_step += batch_size
+
+            # ε_t and the learning rate for this update: progress t includes the rollout just collected (SPEC §2).
+            clip_range = schedule.value(global_step, total_timesteps)
+            learning_rate = config["learning_rate"]
+            if config["lr_schedule"] == "linear":
+                learning_rate *= max(1.0 - global_step / total_timesteps, 0.0)
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate
+
+            advantages, returns = compute_gae(buffer.rewards, buffer.values, bootstrap_values(buffer), buffer.dones,
+                                              config["gamma"], config["gae_lambda"])
+            stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, config)
+            schedule.observe(stats["ratio_deviation"])
+
+            for step, ret, length in episodes:
+                episodes_csv.writerow([step, ret, length])
+                writer.add_scalar("charts/episodic_return", ret, step)
+                writer.add_scalar("charts/episodic_length", length, step)
+                recent_returns.append(ret)
+            sps = int((global_step - start_step) / (time.time() - start_time))
+            writer.add_scalar("charts/clip_range", clip_range, global_step)
+            writer.add_scalar("charts/learning_rate", learning_rate, global_step)
+            writer.add_scalar("charts/SPS", sps, global_step)
+            for key, value in stats.items():
+                writer.add_scalar(f"losses/{key}", value, global_step)
+            writer.add_scalar("losses/explained_variance",
+                              explained_variance(buffer.values.flatten(), returns.flatten()), global_step)
+            progress.update(batch_size)
+            progress.set_postfix(clip_range=f"{clip_range:.3f}",
+                                 ret=f"{np.mean(recent_returns):.1f}" if recent_returns else "-", refresh=False)
+
+            if stop.requested:
+                break
+            if iteration < num_iterations and time.time() - last_save >= options.checkpoint_interval:
+                save(finished=False)
+                last_save = time.time()
+        state = save(finished=iteration >= num_iterations)
+    finally:
+        stop.restore()
+        progress.close()
+        writer.close()
+        episodes_file.close()
+        envs.close()
+
+    elapsed = time.time() - start_time
+    print(f"{config['env_id']} {config['clip_schedule']} seed {config['seed']}: step {global_step:,} of "
+          f"{total_timesteps:,} in {elapsed:.0f} s ({(global_step - start_step) / max(elapsed, 1e-9):,.0f} steps/s); "
+          f"mean return of the last {len(recent_returns)} episodes: "
+          + (f"{np.mean(recent_returns):.1f}" if recent_returns else "none finished"))
+    if not state["finished"]:
+        print(f"Interrupted: checkpoint saved; continue with --resume --run-dir {run_dir}")
+    return state
+
+
+def open_episodes_csv(path: Path, global_step: int):
+    """episodes.csv opened for writing, with the returns already in it.
+
+    On resume the rows up to the checkpoint's step are kept and those written after it (by an iteration that the
+    checkpoint does not contain) are dropped, so the file ends up as if the run had never stopped.
+    """
+    kept = []
+    if global_step > 0 and path.exists():
+        with open(path, newline="") as file:
+            kept = [row for row in list(csv.reader(file))[1:] if int(row[0]) <= global_step]
+    file = open(path, "w", newline="")
+    writer = csv.writer(file)
+    writer.writerow(["global_step", "return", "length"])
+    writer.writerows(kept)
+    return file, writer, [float(row[1]) for row in kept[-100:]]
+
+
+class StopRequest:
+    """Ctrl-C (or SIGTERM, as sent by Slurm) asks the loop to stop after this iteration and save a checkpoint.
+    A second Ctrl-C stops at once, leaving the last checkpoint written, which is always complete."""
+
+    def __init__(self):
+        self.requested = False
+        self.previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def _handle(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        print("\nStopping after this iteration to save a checkpoint (Ctrl-C again to quit at once).", file=sys.stderr)
+
+    def restore(self):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+# ==============================================================================================================
+# 7. Run directory: config, checkpoints, resume, evaluation
+# ==============================================================================================================
+
+RUN_FILES = ("checkpoint.pt", "config.json", "episodes.csv", "eval.json")
+
+
+def package_versions() -> dict:
+    versions = {"python": platform.python_version()}
+    for package in ("torch", "gymnasium", "numpy", "box2d", "pybullet", "pybullet-envs-gymnasium", "tensorboard"):
+        try:
+            versions[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            versions[package] = None
+    return versions
+
+
+def pack_bytes(data: bytes | None) -> torch.Tensor | None:
+    """Bytes as a uint8 tensor, so that checkpoints load with torch.load(weights_only=True)."""
+    return None if data is None else torch.frombuffer(bytearray(data), dtype=torch.uint8)
+
+
+def checkpoint_env_state(checkpoint: dict | None) -> bytes | None:
+    if checkpoint is None or checkpoint.get("env_state") is None:
+        return None
+    return checkpoint["env_state"].numpy().tobytes()
+
+
+def save_checkpoint(state: dict, path: Path) -> None:
+    """Write to a temporary file, then rename: a crash at any moment leaves the previous checkpoint or the new one."""
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, flag: str) -> dict:
+    """A checkpoint written by this file, or UsageError naming the flag and the file."""
+    if not path.is_file():
+        raise UsageError(f"{flag} {path}: no checkpoint there")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises many types for a damaged file: zip, pickle, EOF, runtime errors
+        reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:120]
+        raise UsageError(f"{flag} {path}: not a readable checkpoint ({reason})") from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise UsageError(f"{flag} {path}: not a checkpoint written by ppo_clip.py (format {CHECKPOINT_FORMAT})")
+    return state
+
+
+def default_run_dir(env_id: str | None, schedule: str | None, seed: int | None) -> Path:
+    """runs/ENV__SCHEDULE__SEED, with the defaults for what is not given."""
+    env_id = env_lib.ENV_ALIASES.get(env_id, env_id) or RUN_DEFAULTS["env_id"]
+    return Path("runs") / f"{env_id}__{schedule or RUN_DEFAULTS['clip_schedule']}__{RUN_DEFAULTS['seed'] if seed is None else seed}"
+
+
+def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
+    """Refuse a directory that holds a run, unless --overwrite, which removes that run's files (and only those)."""
+    existing = [name for name in RUN_FILES if (run_dir / name).exists()] + [
+        path.name for path in run_dir.glob("events.out.tfevents.*")]
+    if existing and not overwrite:
+        finished = None
+        if (run_dir / "checkpoint.pt").exists():
+            try:
+                finished = load_checkpoint(run_dir / "checkpoint.pt", "--run-dir")["finished"]
+            except UsageError:
+                pass
+        status = {True: "a finished run", False: "an interrupted run", None: "a run"}[finished]
+        raise UsageError(f"--run-dir {run_dir} already holds {status}; pass --resume to continue it or --overwrite "
+                         "to replace it")
+    for name in existing:
+        (run_dir / name).unlink()
+    run_dir.mkdir(parents=True, exist_ok=True)
+
+
+def evaluate(state: dict, episodes: int, device: torch.device) -> dict:
+    """Raw returns of `episodes` episodes of a checkpoint's deterministic policy (the mode of π), on a fresh env.
+
+    The observation statistics are the training run's, frozen: evaluation must not adapt them. The env is seeded
+    apart from the training envs (seed + 1,000,000).
+    """
+    config = state["config"]
+    envs = env_lib.make_vec_env(config["env_id"], 1, config["time_feature"], config["normalize"], config["gamma"])
+    if config["normalize"]:
+        envs.load_state_dict(state["normalization"])
+        envs.training = False
+    agent = make_agent(config, envs, device)
+    agent.load_state_dict(state["agent"])
+    obs, _ = envs.reset(seed=config["seed"] + 1_000_000)
+    returns = []
+    while len(returns) < episodes:
+        with torch.no_grad():
+            actions = agent.distribution(torch.as_tensor(obs, dtype=torch.float32, device=device)).mode
+        obs, _, _, _, infos = envs.step(env_actions(actions, envs.single_action_space))
+        returns += [ret for _, ret, _ in env_lib.finished_episodes(infos)]
+    envs.close()
+    result = {"global_step": state["global_step"], "episodes": len(returns), "mean_return": float(np.mean(returns)),
+              "std_return": float(np.std(returns)), "returns": returns}
+    print(f"evaluation of {config['env_id']} at step {state['global_step']:,}: {len(returns)} episodes, "
+          f"return {result['mean_return']:.1f} ± {result['std_return']:.1f}")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    try:
+        options = parser.parse_args(argv)
+        if options.progress is None:
+            options.progress = sys.stderr.isatty()
+        if options.checkpoint is not None and not options.eval_only:
+            raise UsageError("--checkpoint is read by --eval-only; to continue a run use --resume --run-dir DIR")
+        device = resolve_device(options.device)
+        if options.eval_only:
+            if options.checkpoint is None:
+                raise UsageError("--eval-only needs --checkpoint PATH")
+            state = load_checkpoint(options.checkpoint, "--checkpoint")
+            evaluate(state, max(options.eval_episodes, 1), device)
+            return 0
+
+        checkpoint = None
+        if options.resume:
+            if options.overwrite:
+                raise UsageError("--resume and --overwrite exclude each other")
+            run_dir = options.run_dir or default_run_dir(options.env_id, options.clip_schedule, options.seed)
+            checkpoint = load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
+            config = checkpoint["config"]
+            changed = [key for key in RUN_KEYS if getattr(options, key) is not None
+                       and getattr(options, key) != config[key] and not (key == "net_arch"
+                                                                         and list(options.net_arch) == config[key])]
+            if changed:
+                flags = ", ".join(f"--{key.replace('_', '-')} (saved: {config[key]})" for key in changed)
+                raise UsageError(f"--resume continues a run with its saved settings; these differ: {flags}")
+            if checkpoint["finished"]:
+                print(f"{run_dir}: the run is finished; nothing to resume")
+                return 0
+        else:
+            config = resolve_config(options)
+            run_dir = options.run_dir or default_run_dir(config["env_id"], config["clip_schedule"], config["seed"])
+            prepare_run_dir(run_dir, options.overwrite)
+            (run_dir / "config.json").write_text(json.dumps({**config, "versions": package_versions()}, indent=2))
+    except UsageError as error:
+        print(f"ppo_clip.py: error: {error}", file=sys.stderr)
+        return 2
+
+    try:
+        state = train(config, run_dir, options, checkpoint)
+    except KeyboardInterrupt:
+        print(f"\nStopped at once; the last checkpoint in {run_dir} is intact: continue with --resume", file=sys.stderr)
+        return 130
+    if not state["finished"]:
+        return 130
+    if options.eval_episodes > 0:
+        result = evaluate(state, options.eval_episodes, device)
+        (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
+        with SummaryWriter(str(run_dir)) as writer:
+            writer.add_scalar("eval/mean_return", result["mean_return"], state["global_step"])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
