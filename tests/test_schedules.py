@@ -1,0 +1,115 @@
+"""The five clipping strategies of SPEC §3 and the progress t of SPEC §2."""
+
+import pytest
+
+from schedules import SCHEDULES, make_clip_schedule
+
+T = 1_000_000
+FRACTIONS = (0, 0.25, 0.5, 0.75, 1)
+
+
+@pytest.mark.parametrize(
+    "schedule, expected",
+    [
+        ("constant", (0.2, 0.2, 0.2, 0.2, 0.2)),
+        ("linear", (0.2, 0.15, 0.1, 0.05, 0.0)),
+        ("exponential", (0.2, 0.155564, 0.121001, 0.094117, 0.073206)),
+        ("zshape", (0.199995, 0.199331, 0.15, 0.100669, 0.100005)),
+    ],
+)
+def test_spec_test_vectors(schedule, expected):
+    clip = make_clip_schedule(schedule, 0.2)
+    got = [clip.value(int(f * T), T) for f in FRACTIONS]
+    assert got == pytest.approx(expected, abs=5e-7)
+
+
+def test_floors_and_parameters():
+    assert make_clip_schedule("linear", 0.2, clip_end=0.05).value(T, T) == pytest.approx(0.05)
+    assert make_clip_schedule("linear", 0.2, clip_end=0.05).value(T // 2, T) == pytest.approx(0.1)
+    assert make_clip_schedule("exponential", 0.2, clip_end=0.1).value(T, T) == pytest.approx(0.1)
+    assert make_clip_schedule("exponential", 0.2, alpha=0.9).value(T // 100, T) == pytest.approx(0.18)
+    assert make_clip_schedule("exponential", 0.2, alpha=1.0).value(T, T) == pytest.approx(0.2)
+    zshape = make_clip_schedule("zshape", 0.4, clip_end=0.2)
+    assert zshape.value(T // 2, T) == pytest.approx(0.3)
+
+
+def test_progress_past_the_budget_counts_as_the_end():
+    # The last rollout overshoots T when T is not a multiple of the batch.
+    assert make_clip_schedule("linear", 0.2).value(T + 500, T) == 0.0
+    assert make_clip_schedule("exponential", 0.2).value(2 * T, T) == pytest.approx(0.073206, abs=5e-7)
+
+
+def test_movavg_window_follows_observed_deviations():
+    clip = make_clip_schedule("movavg", 0.2, window=3, lower=0.0, upper=1.0)
+    assert clip.value(0, T) == pytest.approx(0.2)  # window starts as n copies of ε0
+    clip.observe(0.5)
+    assert clip.value(0, T) == pytest.approx((0.2 + 0.2 + 0.5) / 3)
+    clip.observe(0.5)
+    clip.observe(0.5)
+    assert clip.value(0, T) == pytest.approx(0.5)  # the ε0 entries have left the window
+    clip.observe(0.2)
+    assert clip.value(0, T) == pytest.approx(0.4)
+    assert clip.value(T, T) == clip.value(0, T)  # it depends on what was observed, not on t
+
+
+def test_movavg_bounds():
+    clip = make_clip_schedule("movavg", 0.2, window=2)  # ε_lb = 0.1, ε_ub = ε0 = 0.2
+    clip.observe(0.9)
+    clip.observe(0.9)
+    assert clip.value(0, T) == pytest.approx(0.2)
+    clip.observe(0.01)
+    clip.observe(0.01)
+    assert clip.value(0, T) == pytest.approx(0.1)
+    wide = make_clip_schedule("movavg", 0.2, window=1, lower=0.05, upper=0.3)
+    wide.observe(0.25)
+    assert wide.value(0, T) == pytest.approx(0.25)
+    wide.observe(0.5)
+    assert wide.value(0, T) == pytest.approx(0.3)
+    wide.observe(0.01)
+    assert wide.value(0, T) == pytest.approx(0.05)
+
+
+def test_movavg_state_round_trip():
+    clip = make_clip_schedule("movavg", 0.2, window=4, lower=0.0, upper=1.0)
+    for deviation in (0.3, 0.05, 0.7):
+        clip.observe(deviation)
+    restored = make_clip_schedule("movavg", 0.2, window=4, lower=0.0, upper=1.0)
+    assert restored.value(0, T) != clip.value(0, T)
+    restored.load_state_dict(clip.state_dict())
+    assert restored.value(0, T) == clip.value(0, T)
+    clip.observe(0.9)
+    restored.observe(0.9)
+    assert restored.value(0, T) == clip.value(0, T)
+    with pytest.raises(ValueError, match="--clip-window"):
+        make_clip_schedule("movavg", 0.2, window=3).load_state_dict(clip.state_dict())
+
+
+def test_stateless_schedules_ignore_observations():
+    for name in ("constant", "linear", "exponential", "zshape"):
+        clip = make_clip_schedule(name, 0.2)
+        before = clip.value(T // 3, T)
+        clip.observe(5.0)
+        assert clip.value(T // 3, T) == before
+
+
+@pytest.mark.parametrize(
+    "kwargs, flag",
+    [
+        ({"schedule": "cosine"}, "--clip-schedule"),
+        ({"clip_init": 0.0}, "--clip-init"),
+        ({"clip_init": -0.1}, "--clip-init"),
+        ({"schedule": "exponential", "alpha": 0.0}, "--clip-alpha"),
+        ({"schedule": "exponential", "alpha": 1.01}, "--clip-alpha"),
+        ({"schedule": "movavg", "window": 0}, "--clip-window"),
+        ({"schedule": "movavg", "lower": 0.3, "upper": 0.2}, "--clip-lower"),
+        ({"schedule": "linear", "clip_end": -0.1}, "--clip-end"),
+    ],
+)
+def test_invalid_parameters_name_the_flag(kwargs, flag):
+    kwargs = {"schedule": "constant", "clip_init": 0.2, **kwargs}
+    with pytest.raises(ValueError, match=flag):
+        make_clip_schedule(**kwargs)
+
+
+def test_all_five_exist():
+    assert SCHEDULES == ("constant", "linear", "exponential", "zshape", "movavg")

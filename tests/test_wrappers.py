@@ -1,0 +1,134 @@
+"""Observation normalisation, reward scaling and the time feature (SPEC §4)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+import envs as env_lib
+from envs import RunningMeanStd, TimeFeature, VecNormalize
+
+GAMMA = 0.99
+
+
+def record(num_envs=4, steps=300, seed=0):
+    """A raw and a normalised Pendulum vector env driven by the same seeded actions, side by side."""
+    raw = env_lib.make_vec_env("Pendulum-v1", num_envs, False, False, GAMMA)
+    normalised = env_lib.make_vec_env("Pendulum-v1", num_envs, False, True, GAMMA)
+    actions = np.random.default_rng(seed).uniform(-2, 2, (steps, num_envs, 1)).astype(np.float32)
+    raw_obs, _ = raw.reset(seed=seed)
+    norm_obs, _ = normalised.reset(seed=seed)
+    sequence = [(raw_obs, None, None, norm_obs, None)]
+    for action in actions:
+        raw_obs, reward, term, trunc, _ = raw.step(action)
+        norm_obs, scaled, *_ = normalised.step(action)
+        sequence.append((raw_obs, reward, term | trunc, norm_obs, scaled))
+    return sequence, normalised
+
+
+def test_running_mean_std_matches_numpy():
+    rng = np.random.default_rng(1)
+    batches = [rng.normal(3.0, 2.0, (n, 5)) * [1, 10, 0.1, 1, 5] for n in (1, 7, 64, 3, 200)]
+    rms = RunningMeanStd((5,))
+    for batch in batches:
+        rms.update(batch)
+    data = np.concatenate(batches)
+    assert rms.count == len(data)
+    assert np.allclose(rms.mean, data.mean(axis=0), rtol=1e-12)
+    assert np.allclose(rms.var, data.var(axis=0), rtol=1e-10)
+
+
+def test_observation_normalisation_against_numpy():
+    sequence, _ = record()
+    seen = []
+    for raw_obs, _, _, norm_obs, _ in sequence:
+        seen.append(raw_obs)
+        data = np.concatenate(seen)  # the statistics include the observation being normalised
+        expected = np.clip((raw_obs - data.mean(0)) / np.sqrt(data.var(0) + 1e-8), -10, 10)
+        assert np.allclose(norm_obs, expected, atol=1e-5)
+    assert len(seen) > 100
+
+
+def test_reward_scaling_against_numpy():
+    sequence, _ = record()
+    discounted = np.zeros(4)
+    history = []
+    ended = 0
+    for _, reward, done, _, scaled in sequence[1:]:
+        discounted = discounted * GAMMA + reward
+        history.append(discounted.copy())
+        expected = np.clip(reward / np.sqrt(np.concatenate(history).var() + 1e-8), -10, 10)
+        assert np.allclose(scaled, expected, rtol=1e-6)
+        discounted[done] = 0.0
+        ended += done.sum()
+    assert ended >= 4  # Pendulum's 200-step limit passed: the discounted return was reset
+
+
+def test_reward_scaling_clips():
+    vec = VecNormalize(SyncVectorEnv([lambda: gym.make("CartPole-v1")], autoreset_mode=AutoresetMode.SAME_STEP),
+                       GAMMA)
+    vec.ret_rms.var = np.array(1e-6)
+    assert vec.scale_reward(np.array([1.0, -1.0])).tolist() == [10.0, -10.0]
+
+
+def test_final_observation_is_normalised_too():
+    # V(final obs) bootstraps a truncated episode, so the final obs must be scaled like every other input of V.
+    raw = env_lib.make_vec_env("Pendulum-v1", 1, False, False, GAMMA)
+    normalised = env_lib.make_vec_env("Pendulum-v1", 1, False, True, GAMMA)
+    raw.reset(seed=2)
+    normalised.reset(seed=2)
+    action = np.full((1, 1), 0.5, np.float32)
+    for _ in range(200):  # Pendulum's time limit
+        _, _, _, raw_trunc, raw_infos = raw.step(action)
+        _, _, _, trunc, infos = normalised.step(action)
+    assert raw_trunc[0] and trunc[0] and infos["_final_obs"][0]
+    final = infos["final_obs"][0]
+    assert final.dtype == np.float32
+    assert np.allclose(final, normalised.normalize_obs(raw_infos["final_obs"][0]), atol=1e-6)
+    assert not np.allclose(final, raw_infos["final_obs"][0], atol=1e-2)
+
+
+def test_statistics_frozen_and_restored_through_a_checkpoint(tmp_path):
+    _, trained = record(steps=100)
+    path = tmp_path / "stats.pt"
+    torch.save({"normalization": trained.state_dict()}, path)
+    state = torch.load(path, weights_only=True)["normalization"]
+
+    evaluation = env_lib.make_vec_env("Pendulum-v1", 4, False, True, GAMMA)
+    evaluation.load_state_dict(state)
+    evaluation.training = False
+    obs, _ = evaluation.reset(seed=5)
+    for _ in range(50):
+        obs, reward, *_ = evaluation.step(np.ones((4, 1), np.float32))
+    for rms, saved in ((evaluation.obs_rms, state["obs_rms"]), (evaluation.ret_rms, state["ret_rms"])):
+        assert rms.mean.tolist() == pytest.approx(saved["mean"]) and rms.count == saved["count"]
+        assert np.asarray(rms.var).tolist() == pytest.approx(saved["var"])
+    assert np.allclose(trained.normalize_obs(obs.astype(np.float64)), evaluation.normalize_obs(obs.astype(np.float64)))
+    assert np.array_equal(trained.obs_rms.mean, evaluation.obs_rms.mean)
+
+
+def test_time_feature_is_one_minus_k_over_K():
+    env = TimeFeature(gym.make("Pendulum-v1"))
+    assert env.max_steps == 200
+    assert env.observation_space.shape == (4,)
+    obs, _ = env.reset(seed=0)
+    assert obs[-1] == 1.0
+    for k in range(1, 201):
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert obs[-1] == pytest.approx(1 - k / 200)
+        assert env.observation_space.contains(obs)
+    assert truncated and obs[-1] == 0.0
+    obs, _ = env.reset()
+    assert obs[-1] == 1.0
+
+
+def test_time_feature_on_pybullet_hopper():
+    env_lib.resolve_env_id("HopperBulletEnv-v0")
+    env = env_lib.make_env("HopperBulletEnv-v0", time_feature=True)()
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (16,) and obs[-1] == 1.0
+    for k in range(1, 4):
+        obs, *_ = env.step(env.action_space.sample())
+        assert obs[-1] == pytest.approx(1 - k / 1000)
+    env.close()
