@@ -246,9 +246,14 @@ class VecNormalize(VectorWrapper):
     def state_dict(self) -> dict:
         return {"obs_rms": self.obs_rms.state_dict(), "ret_rms": self.ret_rms.state_dict(), "returns": self.returns.tolist()}
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_statistics(self, state: dict) -> None:
+        """The running statistics only (what evaluation needs, whatever its number of envs)."""
         self.obs_rms.load_state_dict(state["obs_rms"])
         self.ret_rms.load_state_dict(state["ret_rms"])
+
+    def load_state_dict(self, state: dict) -> None:
+        """Statistics and the per-env discounted returns, to resume training with the same envs."""
+        self.load_statistics(state)
         self.returns = np.asarray(state["returns"], np.float64)
 
 

@@ -726,7 +726,7 @@ def evaluate(state: dict, episodes: int, device: torch.device) -> dict:
     config = state["config"]
     envs = env_lib.make_vec_env(config["env_id"], 1, config["time_feature"], config["normalize"], config["gamma"])
     if config["normalize"]:
-        envs.load_state_dict(state["normalization"])
+        envs.load_statistics(state["normalization"])
         envs.training = False
     agent = make_agent(config, envs, device)
     agent.load_state_dict(state["agent"])

@@ -96,7 +96,7 @@ def test_statistics_frozen_and_restored_through_a_checkpoint(tmp_path):
     state = torch.load(path, weights_only=True)["normalization"]
 
     evaluation = env_lib.make_vec_env("Pendulum-v1", 4, False, True, GAMMA)
-    evaluation.load_state_dict(state)
+    evaluation.load_statistics(state)
     evaluation.training = False
     obs, _ = evaluation.reset(seed=5)
     for _ in range(50):

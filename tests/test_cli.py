@@ -1,0 +1,181 @@
+"""The command line: the study's settings, what a run writes, bad inputs, TensorBoard, determinism, evaluation."""
+
+import csv
+import json
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import ppo_clip
+from conftest import TINY, python
+
+TAGS = [
+    "charts/episodic_return", "charts/episodic_length", "charts/clip_range", "charts/learning_rate", "charts/SPS",
+    "losses/policy_loss", "losses/value_loss", "losses/entropy", "losses/approx_kl", "losses/clipfrac",
+    "losses/ratio_deviation", "losses/explained_variance",
+]
+
+
+def events(run_dir):
+    accumulator = EventAccumulator(str(run_dir))
+    accumulator.Reload()
+    return accumulator
+
+
+def read_episodes(run_dir):
+    with open(run_dir / "episodes.csv", newline="") as file:
+        return list(csv.DictReader(file))
+
+
+@pytest.mark.parametrize(
+    "env_id, expected",
+    [
+        ("CartPole-v1", dict(total_timesteps=100_000, num_envs=8, num_steps=32, minibatch_size=256, update_epochs=20,
+                             gamma=0.98, gae_lambda=0.8, learning_rate=1e-3, lr_schedule="linear", clip_init=0.2)),
+        ("Pendulum-v0", dict(env_id="Pendulum-v1", total_timesteps=2_000_000, num_envs=8, num_steps=2048,
+                             minibatch_size=64, update_epochs=10, gamma=0.99, gae_lambda=0.95, learning_rate=3e-4)),
+        ("Acrobot-v1", dict(total_timesteps=200_000, num_envs=16, num_steps=256, update_epochs=4, gae_lambda=0.94,
+                            normalize=True)),
+        ("LunarLanderContinuous-v3", dict(num_envs=16, num_steps=1024, gamma=0.999, gae_lambda=0.98, ent_coef=0.01)),
+        ("BipedalWalker-v3", dict(num_steps=2048, learning_rate=2.5e-4, normalize=True, ent_coef=0.001)),
+        ("HopperBulletEnv-v0", dict(total_timesteps=1_000_000, num_envs=16, num_steps=512, minibatch_size=128,
+                                    update_epochs=20, gae_lambda=0.92, learning_rate=3e-5, time_feature=True,
+                                    normalize=True, net_arch=[256, 256], activation="relu", ortho_init=False,
+                                    log_std_init=-2.0, clip_init=0.4)),
+        ("Walker2DBulletEnv-v0", dict(total_timesteps=2_000_000, gae_lambda=0.92, clip_init=0.4, time_feature=True)),
+        ("HalfCheetahBulletEnv-v0", dict(total_timesteps=2_000_000, gae_lambda=0.9, net_arch=[256, 256])),
+    ],
+)
+def test_study_settings_are_the_defaults(env_id, expected):
+    config = ppo_clip.resolve_config(ppo_clip.build_parser().parse_args(["--env-id", env_id]))
+    expected = {"env_id": env_id, **expected}
+    assert {key: config[key] for key in expected} == expected
+    assert config["vf_coef"] == 0.5 and config["max_grad_norm"] == 0.5
+
+
+def test_each_setting_has_its_own_flag():
+    args = ["--env-id", "HopperBulletEnv-v0", "--total-timesteps", "5e4", "--num-envs", "2", "--num-steps", "64",
+            "--minibatch-size", "32", "--update-epochs", "3", "--learning-rate", "1e-3", "--lr-schedule", "linear",
+            "--gamma", "0.9", "--gae-lambda", "0.5", "--ent-coef", "0.1", "--vf-coef", "1", "--max-grad-norm", "2",
+            "--clip-init", "0.3", "--clip-schedule", "zshape", "--clip-end", "0.05", "--net-arch", "32",
+            "--activation", "tanh", "--ortho-init", "--log-std-init", "0", "--no-normalize", "--no-time-feature",
+            "--seed", "7"]
+    config = ppo_clip.resolve_config(ppo_clip.build_parser().parse_args(args))
+    assert config == {**config, "total_timesteps": 50_000, "num_envs": 2, "num_steps": 64, "minibatch_size": 32,
+                      "update_epochs": 3, "learning_rate": 1e-3, "lr_schedule": "linear", "gamma": 0.9,
+                      "gae_lambda": 0.5, "ent_coef": 0.1, "vf_coef": 1.0, "max_grad_norm": 2.0, "clip_init": 0.3,
+                      "clip_schedule": "zshape", "clip_end": 0.05, "net_arch": [32], "activation": "tanh",
+                      "ortho_init": True, "log_std_init": 0.0, "normalize": False, "time_feature": False, "seed": 7}
+
+
+def test_help_documents_every_flag():
+    result = python("--help")
+    assert result.returncode == 0
+    parser = ppo_clip.build_parser()
+    for action in parser._actions:
+        for flag in action.option_strings:
+            assert flag in result.stdout
+        assert action.help
+    for flag in ("--env-id", "--clip-schedule", "--clip-init", "--clip-end", "--clip-alpha", "--clip-window",
+                 "--clip-lower", "--clip-upper", "--seed", "--total-timesteps", "--num-envs", "--num-steps",
+                 "--minibatch-size", "--update-epochs", "--learning-rate", "--gamma", "--gae-lambda", "--ent-coef",
+                 "--vf-coef", "--max-grad-norm", "--run-dir", "--device", "--eval-episodes", "--resume", "--overwrite"):
+        assert flag in result.stdout
+    assert "HopperBulletEnv-v0" in result.stdout  # the table of the study's settings
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tiny") / "run"
+    assert ppo_clip.main([*TINY, "--run-dir", str(run_dir), "--eval-episodes", "3"]) == 0
+    return run_dir
+
+
+def test_run_directory_contents(tiny_run):
+    assert sorted(p.name for p in tiny_run.iterdir() if not p.name.startswith("events")) == [
+        "checkpoint.pt", "config.json", "episodes.csv", "eval.json"]
+    config = json.loads((tiny_run / "config.json").read_text())
+    for key in ppo_clip.RUN_KEYS:
+        assert key in config
+    assert config["versions"]["torch"] == torch.__version__
+    assert config["versions"]["gymnasium"] == "1.4.0"
+
+    episodes = read_episodes(tiny_run)
+    assert episodes and list(episodes[0]) == ["global_step", "return", "length"]
+    steps = [int(row["global_step"]) for row in episodes]
+    assert steps == sorted(steps) and steps[-1] <= 1024
+    assert all(float(row["return"]) == float(row["length"]) for row in episodes)  # CartPole's raw return: +1 a step
+
+    state = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
+    assert state["finished"] and state["global_step"] == 1024 and state["iteration"] == 4
+    for key in ("agent", "optimizer", "schedule", "normalization", "torch_rng", "env_state", "config"):
+        assert key in state
+    assert not (tiny_run / "checkpoint.pt.tmp").exists()
+    evaluation = json.loads((tiny_run / "eval.json").read_text())
+    assert evaluation["episodes"] == 3 and len(evaluation["returns"]) == 3
+
+
+def test_tensorboard_tags(tiny_run):
+    accumulator = events(tiny_run)
+    scalars = set(accumulator.Tags()["scalars"])
+    assert set(TAGS) <= scalars
+    assert "eval/mean_return" in scalars
+    assert accumulator.Tags()["tensors"]  # add_text("hyperparameters") is stored as a tensor summary
+    clip = accumulator.Scalars("charts/clip_range")
+    assert [event.step for event in clip] == [256, 512, 768, 1024]
+
+
+def test_first_update_sees_the_first_rollout(tmp_path):
+    # SPEC §2: ε is computed after the rollout, so update k sees t = k · n_envs · n_steps.
+    run_dir = tmp_path / "linear"
+    assert ppo_clip.main([*TINY, "--clip-schedule", "linear", "--clip-init", "0.4", "--total-timesteps", "2048",
+                          "--run-dir", str(run_dir)]) == 0
+    clip = events(run_dir).Scalars("charts/clip_range")
+    assert [event.step for event in clip] == [256 * k for k in range(1, 9)]
+    assert [event.value for event in clip] == pytest.approx([0.4 * (1 - 256 * k / 2048) for k in range(1, 9)])
+    lr = events(run_dir).Scalars("charts/learning_rate")  # CartPole's lin_1e-3 uses the same progress
+    assert [event.value for event in lr] == pytest.approx([1e-3 * (1 - 256 * k / 2048) for k in range(1, 9)])
+
+
+def test_movavg_run_logs_its_window_updates(tmp_path):
+    run_dir = tmp_path / "movavg"
+    assert ppo_clip.main([*TINY, "--clip-schedule", "movavg", "--clip-window", "2", "--clip-lower", "0.01",
+                          "--clip-upper", "0.5", "--run-dir", str(run_dir)]) == 0
+    accumulator = events(run_dir)
+    clip = [event.value for event in accumulator.Scalars("charts/clip_range")]
+    deviation = [event.value for event in accumulator.Scalars("losses/ratio_deviation")]
+    assert clip[0] == pytest.approx(0.2)
+    assert clip[1] == pytest.approx((0.2 + deviation[0]) / 2)
+    assert clip[2] == pytest.approx(min(max((deviation[0] + deviation[1]) / 2, 0.01), 0.5))
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["schedule"]["window"] == pytest.approx(deviation[-2:])
+
+
+def test_same_seed_same_episodes(tmp_path):
+    for name, seed in (("a", 3), ("b", 3), ("c", 4)):
+        assert ppo_clip.main([*TINY, "--seed", str(seed), "--run-dir", str(tmp_path / name)]) == 0
+    a, b, c = ((tmp_path / name / "episodes.csv").read_text() for name in "abc")
+    assert a == b
+    assert a != c
+
+
+def test_eval_only_on_a_checkpoint(tiny_run, cli):
+    code, out, _ = cli("--checkpoint", tiny_run / "checkpoint.pt", "--eval-only", "--eval-episodes", "4")
+    assert code == 0
+    assert "4 episodes, return" in out and "±" in out
+
+
+@pytest.mark.parametrize("env_id", ["Pendulum-v1", "Acrobot-v1", "LunarLanderContinuous-v3", "BipedalWalker-v3",
+                                    "HopperBulletEnv-v0", "Walker2DBulletEnv-v0", "HalfCheetahBulletEnv-v0"])
+def test_each_task_trains_and_evaluates(env_id, tmp_path, cli):
+    run_dir = tmp_path / "run"
+    code, out, err = cli("--env-id", env_id, "--num-envs", "2", "--num-steps", "64", "--minibatch-size", "64",
+                         "--update-epochs", "2", "--total-timesteps", "256", "--eval-episodes", "1",
+                         "--run-dir", run_dir)
+    assert code == 0, err
+    assert "evaluation of" in out
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["finished"] and state["global_step"] == 256
+    assert (state["normalization"] is not None) == state["config"]["normalize"]
+    assert len(events(run_dir).Scalars("charts/clip_range")) == 2
