@@ -539,7 +539,6 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
             "torch_rng": torch.get_rng_state(), "next_obs": next_obs.cpu(),
             "env_state": pack_bytes(env_lib.env_state(envs)),
         }
-        episodes_file.flush()
         save_checkpoint(state, run_dir / "checkpoint.pt")
         return state
 
@@ -580,6 +579,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
                 writer.add_scalar(f"losses/{key}", value, global_step)
             writer.add_scalar("losses/explained_variance",
                               explained_variance(buffer.values.flatten(), returns.flatten()), global_step)
+            episodes_file.flush()
             progress.update(batch_size)
             progress.set_postfix(clip_range=f"{clip_range:.3f}",
                                  ret=f"{np.mean(recent_returns):.1f}" if recent_returns else "-", refresh=False)

@@ -1,0 +1,112 @@
+"""Bad inputs exit non-zero with one line naming the flag or file and what is allowed, and touch nothing on disk."""
+
+import pytest
+import torch
+
+import ppo_clip
+from conftest import TINY, python
+
+
+@pytest.fixture
+def finished_run(tmp_path):
+    run_dir = tmp_path / "finished"
+    assert ppo_clip.main([*TINY, "--run-dir", str(run_dir)]) == 0
+    return run_dir
+
+
+def snapshot(run_dir):
+    return {path.name: path.read_bytes() for path in sorted(run_dir.iterdir())}
+
+
+BAD = [
+    (["--env-id", "NoSuchEnv-v9"], ["--env-id", "CartPole-v1", "HopperBulletEnv-v0"]),
+    (["--clip-schedule", "cosine"], ["--clip-schedule", "constant", "linear", "exponential", "zshape", "movavg"]),
+    (["--clip-init", "0"], ["--clip-init", "> 0"]),
+    (["--clip-init", "-0.2"], ["--clip-init", "> 0"]),
+    (["--clip-schedule", "exponential", "--clip-alpha", "0"], ["--clip-alpha", "> 0"]),
+    (["--clip-schedule", "exponential", "--clip-alpha", "1.5"], ["--clip-alpha", "<= 1"]),
+    (["--clip-schedule", "movavg", "--clip-window", "0"], ["--clip-window", ">= 1"]),
+    (["--clip-schedule", "movavg", "--clip-window", "2.5"], ["--clip-window", "integer"]),
+    (["--clip-schedule", "movavg", "--clip-lower", "0.3", "--clip-upper", "0.2"], ["--clip-lower", "--clip-upper"]),
+    (["--clip-schedule", "movavg", "--clip-lower", "0.3"], ["--clip-lower", "--clip-upper", "--clip-init"]),
+    (["--minibatch-size", "512"], ["--minibatch-size", "--num-envs", "--num-steps", "at most 256"]),
+    (["--minibatch-size", "100"], ["--minibatch-size", "does not divide", "128"]),
+    (["--num-envs", "0"], ["--num-envs", ">= 1"]),
+    (["--gamma", "1.5"], ["--gamma", "<= 1"]),
+    (["--net-arch", "64,x"], ["--net-arch", "64,64"]),
+    (["--device", "tpu9"], ["--device", "cpu", "cuda"]),
+    (["--activation", "gelu"], ["--activation", "tanh", "relu"]),
+]
+
+
+@pytest.mark.parametrize("args, words", BAD, ids=[" ".join(args) for args, _ in BAD])
+def test_bad_input_is_one_line_naming_the_flag(args, words, finished_run, cli):
+    before = snapshot(finished_run)
+    code, out, err = cli(*TINY, "--run-dir", finished_run, "--overwrite", *args)
+    assert code != 0
+    assert len(err.strip().splitlines()) == 1, err
+    for word in words:
+        assert word in err
+    assert snapshot(finished_run) == before  # not even --overwrite removed anything
+
+
+def test_a_finished_run_is_not_overwritten(finished_run, cli):
+    before = snapshot(finished_run)
+    code, _, err = cli(*TINY, "--run-dir", finished_run)
+    assert code != 0
+    assert "already holds a finished run" in err and "--resume" in err and "--overwrite" in err
+    assert snapshot(finished_run) == before
+    code, out, _ = cli("--resume", "--run-dir", finished_run)
+    assert code == 0 and "finished" in out
+    assert snapshot(finished_run) == before
+    code, _, _ = cli(*TINY, "--run-dir", finished_run, "--overwrite", "--seed", "9")
+    assert code == 0
+    assert torch.load(finished_run / "checkpoint.pt", weights_only=True)["config"]["seed"] == 9
+
+
+@pytest.mark.parametrize("content", [b"", b"not a checkpoint at all", None])
+def test_missing_or_corrupt_checkpoint(content, finished_run, tmp_path, cli):
+    path = finished_run / "checkpoint.pt"
+    if content is None:
+        path.unlink()
+        reason = "no checkpoint"
+    else:
+        path.write_bytes(content)
+        reason = "not a readable checkpoint"
+    before = snapshot(finished_run)
+    for args in (["--resume", "--run-dir", finished_run], ["--eval-only", "--checkpoint", path]):
+        code, _, err = cli(*args)
+        assert code != 0
+        assert len(err.strip().splitlines()) == 1 and reason in err and str(path) in err
+        assert snapshot(finished_run) == before
+
+
+def test_truncated_checkpoint(finished_run, cli):
+    path = finished_run / "checkpoint.pt"
+    path.write_bytes(path.read_bytes()[:5000])
+    code, _, err = cli("--eval-only", "--checkpoint", path)
+    assert code != 0 and "not a readable checkpoint" in err and len(err.strip().splitlines()) == 1
+
+
+def test_a_foreign_torch_file_is_refused(tmp_path, cli):
+    path = tmp_path / "weights.pt"
+    torch.save({"weight": torch.zeros(3)}, path)
+    code, _, err = cli("--eval-only", "--checkpoint", path)
+    assert code != 0 and "not a checkpoint written by ppo_clip.py" in err
+
+
+def test_resume_with_changed_settings_is_refused(tmp_path, cli):
+    run_dir = tmp_path / "run"
+    assert ppo_clip.main([*TINY, "--run-dir", str(run_dir)]) == 0
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    state["finished"] = False
+    torch.save(state, run_dir / "checkpoint.pt")
+    code, _, err = cli("--resume", "--run-dir", run_dir, "--learning-rate", "0.5")
+    assert code != 0 and "--learning-rate" in err and "saved" in err
+
+
+def test_exit_code_from_the_shell(finished_run):
+    result = python("--clip-schedule", "cosine", "--run-dir", finished_run)
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [result.stderr.strip()]
+    assert result.stderr.startswith("ppo_clip.py: error: argument --clip-schedule: invalid choice")

@@ -1,0 +1,120 @@
+"""Interrupted runs: Ctrl-C and crashes leave a usable checkpoint, and --resume ends where an uninterrupted run ends."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from conftest import ROOT
+
+
+def start(*args):
+    return subprocess.Popen([sys.executable, str(ROOT / "ppo_clip.py"), "--eval-episodes", "0", *map(str, args)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish(process, timeout=300):
+    out, err = process.communicate(timeout=timeout)
+    return process.returncode, out, err
+
+
+def wait_until(condition, process, timeout=120):
+    deadline = time.time() + timeout
+    while not condition():
+        assert process.poll() is None, "the run ended before it could be interrupted"
+        assert time.time() < deadline
+        time.sleep(0.02)
+
+
+def episode_rows(run_dir):
+    path = run_dir / "episodes.csv"
+    return path.read_text().count("\n") - 1 if path.exists() else 0
+
+
+def checkpoint_step(run_dir):
+    try:
+        return torch.load(run_dir / "checkpoint.pt", weights_only=True)["global_step"]
+    except Exception:
+        return 0
+
+
+def assert_same_run(resumed_dir, reference_dir):
+    resumed = torch.load(resumed_dir / "checkpoint.pt", weights_only=True)
+    reference = torch.load(reference_dir / "checkpoint.pt", weights_only=True)
+    assert resumed["finished"] and reference["finished"]
+    assert resumed["global_step"] == reference["global_step"]
+    assert resumed["agent"].keys() == reference["agent"].keys()
+    for name, tensor in reference["agent"].items():
+        assert torch.equal(resumed["agent"][name], tensor), name
+    assert resumed["normalization"] == reference["normalization"]
+    assert resumed["schedule"] == reference["schedule"]
+    assert (resumed_dir / "episodes.csv").read_text() == (reference_dir / "episodes.csv").read_text()
+
+
+def clip_range_steps(run_dir):
+    accumulator = EventAccumulator(str(run_dir))
+    accumulator.Reload()
+    return [event.step for event in accumulator.Scalars("charts/clip_range")]
+
+
+def test_ctrl_c_then_resume_gives_the_same_weights(tmp_path):
+    args = ["--env-id", "CartPole-v1", "--total-timesteps", "16384", "--clip-schedule", "movavg", "--seed", "5"]
+    reference = start(*args, "--run-dir", tmp_path / "reference")
+    interrupted = start(*args, "--run-dir", tmp_path / "interrupted")
+    wait_until(lambda: episode_rows(tmp_path / "interrupted") >= 20, interrupted)
+    interrupted.send_signal(signal.SIGINT)
+    code, out, err = finish(interrupted)
+    assert code == 130, err
+    assert "--resume" in out and "Stopping after this iteration" in err
+    state = torch.load(tmp_path / "interrupted" / "checkpoint.pt", weights_only=True)
+    assert not state["finished"] and 0 < state["global_step"] < 16384
+
+    code, _, err = finish(start("--resume", "--run-dir", tmp_path / "interrupted"))
+    assert code == 0, err
+    assert finish(reference)[0] == 0
+    assert_same_run(tmp_path / "interrupted", tmp_path / "reference")
+    assert clip_range_steps(tmp_path / "interrupted") == [256 * k for k in range(1, 65)]
+
+
+def test_crash_then_resume_gives_the_same_weights(tmp_path):
+    # Acrobot: normalisation statistics and per-env discounted returns are part of the state to restore.
+    args = ["--env-id", "Acrobot-v1", "--num-envs", "4", "--num-steps", "64", "--total-timesteps", "12800",
+            "--checkpoint-interval", "0", "--seed", "2"]
+    reference = start(*args, "--run-dir", tmp_path / "reference")
+    crashed = start(*args, "--run-dir", tmp_path / "crashed")
+    wait_until(lambda: checkpoint_step(tmp_path / "crashed") >= 2560, crashed)
+    crashed.send_signal(signal.SIGKILL)
+    finish(crashed)
+    assert checkpoint_step(tmp_path / "crashed") < 12800
+
+    code, _, err = finish(start("--resume", "--run-dir", tmp_path / "crashed"))
+    assert code == 0, err
+    assert finish(reference)[0] == 0
+    assert_same_run(tmp_path / "crashed", tmp_path / "reference")
+    assert clip_range_steps(tmp_path / "crashed") == [256 * k for k in range(1, 51)]
+
+
+def test_resume_of_a_box2d_task_continues_with_new_episodes(tmp_path):
+    # Box2D envs cannot be pickled mid-episode: the resumed run starts new episodes and still completes.
+    run_dir = tmp_path / "lander"
+    args = ["--env-id", "LunarLanderContinuous-v3", "--num-envs", "2", "--num-steps", "64", "--update-epochs", "1",
+            "--total-timesteps", "25600", "--checkpoint-interval", "0", "--run-dir", run_dir]
+    process = start(*args)
+    wait_until(lambda: checkpoint_step(run_dir) >= 1280, process)
+    process.send_signal(signal.SIGTERM)
+    code, _, err = finish(process)
+    assert code == 130, err
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["env_state"] is None and not state["finished"]
+
+    code, out, err = finish(start("--resume", "--run-dir", run_dir))
+    assert code == 0, err
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["finished"] and state["global_step"] == 25600
+    steps = [int(line.split(",")[0]) for line in (run_dir / "episodes.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(steps) and steps
+    assert clip_range_steps(run_dir) == [128 * k for k in range(1, 201)]
