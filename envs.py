@@ -17,7 +17,9 @@ gymnasium's own vector observation wrappers refuse SAME_STEP, which is one reaso
 
 from __future__ import annotations
 
+import multiprocessing
 import pickle
+import signal
 
 import gymnasium as gym
 import numpy as np
@@ -244,7 +246,11 @@ class VecNormalize(VectorWrapper):
         return self.normalize_obs(obs), scaled_rewards, terminations, truncations, infos
 
     def state_dict(self) -> dict:
-        return {"obs_rms": self.obs_rms.state_dict(), "ret_rms": self.ret_rms.state_dict(), "returns": self.returns.tolist()}
+        return {
+            "obs_rms": self.obs_rms.state_dict(),
+            "ret_rms": self.ret_rms.state_dict(),
+            "returns": self.returns.tolist(),
+        }
 
     def load_statistics(self, state: dict) -> None:
         """The running statistics only (what evaluation needs, whatever its number of envs)."""
@@ -266,6 +272,8 @@ def make_env(env_id: str, time_feature: bool, render_mode: str | None = None):
     """A thunk building one sub-env (for the vector env constructors)."""
 
     def thunk():
+        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is for the trainer,
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # which stops cleanly and closes the workers itself
         env = gym.make(env_id, render_mode=render_mode)
         env = gym.wrappers.RecordEpisodeStatistics(env)
         if time_feature:
@@ -290,7 +298,8 @@ def make_vec_env(
         envs = SyncVectorEnv([lambda env=env: env for env in sub_envs], autoreset_mode=AutoresetMode.SAME_STEP)
     else:
         vector_cls = SyncVectorEnv if vector_env == "sync" else AsyncVectorEnv
-        envs = vector_cls([make_env(env_id, time_feature) for _ in range(num_envs)], autoreset_mode=AutoresetMode.SAME_STEP)
+        env_fns = [make_env(env_id, time_feature) for _ in range(num_envs)]
+        envs = vector_cls(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
     return VecNormalize(envs, gamma) if normalize else envs
 
 

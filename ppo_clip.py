@@ -440,14 +440,16 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
     batch_size, minibatch_size = len(obs), config["minibatch_size"]
 
     totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
-    for epoch in range(config["update_epochs"]):
+    for _ in range(config["update_epochs"]):
         ratio_deviation = 0.0
         for indices in torch.randperm(batch_size, device=obs.device).split(minibatch_size):
             dist = agent.distribution(obs[indices])
             log_ratio = dist.log_prob(actions[indices]) - old_logprobs[indices]
             ratio = log_ratio.exp()
             minibatch_advantages = advantages[indices]
-            minibatch_advantages = (minibatch_advantages - minibatch_advantages.mean()) / (minibatch_advantages.std() + 1e-8)
+            if len(indices) > 1:  # normalised per minibatch, as Stable-Baselines3 does
+                minibatch_advantages = (minibatch_advantages - minibatch_advantages.mean()) / (
+                    minibatch_advantages.std() + 1e-8)
 
             policy_loss = -clipped_surrogate(ratio, minibatch_advantages, clip_range).mean()
             value_loss = F.mse_loss(agent.value(obs[indices]), returns[indices])
@@ -582,7 +584,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
             episodes_file.flush()
             progress.update(batch_size)
             progress.set_postfix(clip_range=f"{clip_range:.3f}",
-                                 ret=f"{np.mean(recent_returns):.1f}" if recent_returns else "-", refresh=False)
+                                 mean_return=f"{np.mean(recent_returns):.1f}" if recent_returns else "-", refresh=False)
 
             if stop.requested:
                 break
@@ -695,7 +697,8 @@ def load_checkpoint(path: Path, flag: str) -> dict:
 def default_run_dir(env_id: str | None, schedule: str | None, seed: int | None) -> Path:
     """runs/ENV__SCHEDULE__SEED, with the defaults for what is not given."""
     env_id = env_lib.ENV_ALIASES.get(env_id, env_id) or RUN_DEFAULTS["env_id"]
-    return Path("runs") / f"{env_id}__{schedule or RUN_DEFAULTS['clip_schedule']}__{RUN_DEFAULTS['seed'] if seed is None else seed}"
+    schedule = schedule or RUN_DEFAULTS["clip_schedule"]
+    return Path("runs") / f"{env_id}__{schedule}__{RUN_DEFAULTS['seed'] if seed is None else seed}"
 
 
 def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
@@ -768,9 +771,12 @@ def main(argv: list[str] | None = None) -> int:
             run_dir = options.run_dir or default_run_dir(options.env_id, options.clip_schedule, options.seed)
             checkpoint = load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
             config = checkpoint["config"]
-            changed = [key for key in RUN_KEYS if getattr(options, key) is not None
-                       and getattr(options, key) != config[key] and not (key == "net_arch"
-                                                                         and list(options.net_arch) == config[key])]
+            given = {key: getattr(options, key) for key in RUN_KEYS if getattr(options, key) is not None}
+            if "env_id" in given:
+                given["env_id"] = env_lib.ENV_ALIASES.get(given["env_id"], given["env_id"])
+            if "net_arch" in given:
+                given["net_arch"] = list(given["net_arch"])
+            changed = [key for key, value in given.items() if value != config[key]]
             if changed:
                 flags = ", ".join(f"--{key.replace('_', '-')} (saved: {config[key]})" for key in changed)
                 raise UsageError(f"--resume continues a run with its saved settings; these differ: {flags}")

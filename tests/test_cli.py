@@ -179,3 +179,18 @@ def test_each_task_trains_and_evaluates(env_id, tmp_path, cli):
     assert state["finished"] and state["global_step"] == 256
     assert (state["normalization"] is not None) == state["config"]["normalize"]
     assert len(events(run_dir).Scalars("charts/clip_range")) == 2
+
+
+def test_async_envs_give_the_same_run(tmp_path):
+    for vector_env in ("sync", "async"):
+        assert ppo_clip.main([*TINY, "--vector-env", vector_env, "--run-dir", str(tmp_path / vector_env)]) == 0
+    assert (tmp_path / "sync" / "episodes.csv").read_text() == (tmp_path / "async" / "episodes.csv").read_text()
+    assert torch.load(tmp_path / "async" / "checkpoint.pt", weights_only=True)["env_state"] is None
+
+
+def test_progress_bar_shows_steps_rate_clip_range_and_return(tmp_path):
+    result = python(*TINY, "--progress", "--run-dir", tmp_path / "run")
+    assert result.returncode == 0, result.stderr
+    last = result.stderr.replace("\r", "\n").strip().splitlines()[-1]
+    assert "1.02k/1.02k" in last and "step/s" in last
+    assert "clip_range=0.200" in last and "mean_return=" in last

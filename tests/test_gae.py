@@ -112,7 +112,7 @@ def test_bootstrap_values(rollout):
     value = value_fn(agent)
     next_values = bootstrap_values(buffer)
     for i, log in enumerate(logs):
-        for t, (obs, _, _, next_obs, terminated, truncated) in enumerate(log):
+        for t, (_, _, _, next_obs, terminated, truncated) in enumerate(log):
             if terminated:
                 assert next_values[t, i].item() == 0.0
             else:  # truncated: V(final obs), not V of the reset observation stored at t + 1
@@ -129,7 +129,8 @@ def test_gae_matches_slow_reference(rollout):
     for i, log in enumerate(logs):
         expected = reference_advantages(log, value)
         assert advantages[:, i].tolist() == pytest.approx(expected, abs=1e-4)
-        assert returns[:, i].tolist() == pytest.approx([a + value(t[0]) for a, t in zip(expected, log)], abs=1e-4)
+        expected_returns = [a + value(t[0]) for a, t in zip(expected, log, strict=True)]
+        assert returns[:, i].tolist() == pytest.approx(expected_returns, abs=1e-4)
 
 
 def test_gae_closed_form_single_env():
