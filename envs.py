@@ -5,6 +5,7 @@ Pipeline of one training vector env, innermost first:
     gym.make(env_id)                 the task, with its time limit (TimeLimit) as registered
     RecordEpisodeStatistics          raw episode return and length, before anything rescales the reward
     TimeFeature (PyBullet)           appends 1 − k/K to the observation
+    pixel pipeline (CarRacing)       grayscale, resize to 64×64, stack 4 frames: uint8 of shape (4, 64, 64)
     SyncVectorEnv / AsyncVectorEnv   n copies, SAME_STEP autoreset
     VecNormalize (if normalising)    running observation normalisation and reward scaling, shared by all copies
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 import multiprocessing
 import pickle
 import signal
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -52,10 +54,15 @@ DEFAULT_SETTINGS = {
     "activation": "tanh",
     "ortho_init": True,
     "log_std_init": 0.0,
+    "use_sde": False,
+    "sde_sample_freq": -1,
+    "pixels": False,
 }
 
-# PyBullet tasks (SPEC §5 †). gSDE, which the study also used here, arrives with the pixels/gSDE work.
+# PyBullet tasks (SPEC §5 †).
 _PYBULLET = {
+    "use_sde": True,
+    "sde_sample_freq": 4,
     "time_feature": True,
     "normalize": True,
     "log_std_init": -2.0,
@@ -94,10 +101,20 @@ STUDY_SETTINGS = {
     "HopperBulletEnv-v0": {**_PYBULLET, "total_timesteps": 1_000_000, "gamma": 0.99, "gae_lambda": 0.92},
     "Walker2DBulletEnv-v0": {**_PYBULLET, "total_timesteps": 2_000_000, "gamma": 0.99, "gae_lambda": 0.92},
     "HalfCheetahBulletEnv-v0": {**_PYBULLET, "total_timesteps": 2_000_000, "gamma": 0.99, "gae_lambda": 0.9},
+    # Pixels through the Nature-CNN, whose 512 features feed the heads directly (no hidden layers: net_arch ()).
+    "CarRacing-v3": {
+        "total_timesteps": 1_000_000, "num_envs": 8, "num_steps": 512, "minibatch_size": 128, "update_epochs": 20,
+        "gamma": 0.99, "gae_lambda": 0.9, "learning_rate": 3e-5, "pixels": True, "net_arch": (),
+        "use_sde": True, "sde_sample_freq": 4, "log_std_init": -2.0, "ortho_init": False, "clip_init": 0.4,
+    },
 }
 
 # The article's ids of tasks whose gymnasium version has moved on.
-ENV_ALIASES = {"Pendulum-v0": "Pendulum-v1", "LunarLanderContinuous-v2": "LunarLanderContinuous-v3"}
+ENV_ALIASES = {
+    "Pendulum-v0": "Pendulum-v1",
+    "LunarLanderContinuous-v2": "LunarLanderContinuous-v3",
+    "CarRacing-v0": "CarRacing-v3",
+}
 
 
 def resolve_env_id(env_id: str) -> str:
@@ -120,12 +137,18 @@ def task_settings(env_id: str) -> dict:
     return {**DEFAULT_SETTINGS, **STUDY_SETTINGS.get(env_id, {})}
 
 
-def check_spaces(observation_space: gym.Space, action_space: gym.Space, env_id: str) -> None:
-    """Refuse spaces the networks cannot handle, naming --env-id."""
-    if not (isinstance(observation_space, gym.spaces.Box) and len(observation_space.shape) == 1):
+def check_spaces(observation_space: gym.Space, action_space: gym.Space, env_id: str, pixels: bool) -> None:
+    """Refuse spaces the networks cannot handle, naming the flag. `observation_space` is the raw env's."""
+    shape = getattr(observation_space, "shape", None)
+    if pixels:
+        if not (isinstance(observation_space, gym.spaces.Box) and len(shape) == 3 and shape[-1] == 3
+                and observation_space.dtype == np.uint8):
+            raise ValueError(f"--pixels: --env-id {env_id} observations are {observation_space}, not RGB images "
+                             "(height, width, 3) of uint8")
+    elif not (isinstance(observation_space, gym.spaces.Box) and len(shape) == 1):
+        hint = "; for images pass --pixels" if shape and len(shape) == 3 else ""
         raise ValueError(
-            f"--env-id {env_id}: observations of shape {observation_space.shape} are not supported; "
-            "a flat Box observation is required"
+            f"--env-id {env_id}: observations of shape {shape} are not supported; a flat Box is required{hint}"
         )
     if not isinstance(action_space, (gym.spaces.Discrete, gym.spaces.Box)):
         raise ValueError(f"--env-id {env_id}: action space {action_space} is not supported; Discrete or Box required")
@@ -165,6 +188,22 @@ class TimeFeature(gym.Wrapper):
         observation, reward, terminated, truncated, info = self.env.step(action)
         self.steps += 1
         return self._with_feature(observation), reward, terminated, truncated, info
+
+
+FRAME_SIZE = 64
+FRAME_STACK = 4
+
+
+def pixel_pipeline(env: gym.Env) -> gym.Env:
+    """RGB frames → uint8 (FRAME_STACK, 64, 64): grayscale, resize, stack, channels first (SPEC §4).
+
+    gymnasium's wrappers: grayscale with the ITU-R BT.709 luma weights (0.2125, 0.7154, 0.0721), resize with
+    OpenCV's area interpolation, and a stack of the last 4 frames, oldest first, padded with black frames after a
+    reset (as Stable-Baselines3's VecFrameStack). The frames stay uint8; the network divides by 255.
+    """
+    env = gym.wrappers.GrayscaleObservation(env, keep_dim=False)
+    env = gym.wrappers.ResizeObservation(env, (FRAME_SIZE, FRAME_SIZE))
+    return gym.wrappers.FrameStackObservation(env, FRAME_STACK, padding_type="zero")
 
 
 class RunningMeanStd:
@@ -268,39 +307,45 @@ class VecNormalize(VectorWrapper):
 # --------------------------------------------------------------------------------------------------------------
 
 
-def make_env(env_id: str, time_feature: bool, render_mode: str | None = None):
-    """A thunk building one sub-env (for the vector env constructors)."""
+def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, video_dir: Path | None = None,
+             video_episodes: int = 0):
+    """A thunk building one sub-env (for the vector env constructors).
+
+    With `video_dir`, the first `video_episodes` episodes are recorded as MP4 files there.
+    """
 
     def thunk():
         if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is for the trainer,
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # which stops cleanly and closes the workers itself
-        env = gym.make(env_id, render_mode=render_mode)
+        env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+        if video_dir:  # off-screen frames from env.render(), encoded by moviepy; no display needed
+            env = gym.wrappers.RecordVideo(env, str(video_dir), name_prefix="eval", disable_logger=True,
+                                           episode_trigger=lambda episode: episode < video_episodes)
         env = gym.wrappers.RecordEpisodeStatistics(env)
         if time_feature:
             env = TimeFeature(env)
+        if pixels:
+            env = pixel_pipeline(env)
         return env
 
     return thunk
 
 
-def make_vec_env(
-    env_id: str,
-    num_envs: int,
-    time_feature: bool,
-    normalize: bool,
-    gamma: float,
-    vector_env: str = "sync",
-    env_state: bytes | None = None,
-):
-    """The training vector env. `env_state` (from `env_state()`) restores sub-envs mid-episode on resume."""
+def make_vec_env(config: dict, num_envs: int, vector_env: str = "sync", env_state: bytes | None = None,
+                 video_dir: Path | None = None, video_episodes: int = 0):
+    """The vector env of a run's config (env_id, time_feature, pixels, normalize, gamma).
+
+    `env_state` (from `env_state()`) restores the sub-envs mid-episode on resume.
+    """
     if env_state is not None:
         sub_envs = pickle.loads(env_state)
         envs = SyncVectorEnv([lambda env=env: env for env in sub_envs], autoreset_mode=AutoresetMode.SAME_STEP)
     else:
         vector_cls = SyncVectorEnv if vector_env == "sync" else AsyncVectorEnv
-        env_fns = [make_env(env_id, time_feature) for _ in range(num_envs)]
+        env_fns = [make_env(config["env_id"], config["time_feature"], config["pixels"], video_dir, video_episodes)
+                   for _ in range(num_envs)]
         envs = vector_cls(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
-    return VecNormalize(envs, gamma) if normalize else envs
+    return VecNormalize(envs, config["gamma"]) if config["normalize"] else envs
 
 
 def base_vector_env(envs):

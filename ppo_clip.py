@@ -25,6 +25,7 @@ import csv
 import json
 import os
 import platform
+import shutil
 import signal
 import sys
 import time
@@ -96,13 +97,24 @@ def number(kind, low=None, high=None, low_open=False):
 
 
 def layer_sizes(text):
+    """'64,64' → (64, 64); 'none' → () (the heads read the features directly, as for the CNN)."""
+    if text.strip().lower() in ("", "none"):
+        return ()
     try:
         sizes = tuple(int(size) for size in text.split(","))
     except ValueError:
-        sizes = ()
-    if not sizes or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive layer sizes such as 64,64, got {text!r}")
+        sizes = (0,)
+    if min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive layer sizes such as 64,64, or none; "
+                                         f"got {text!r}")
     return sizes
+
+
+def sde_sample_freq(text):
+    value = number(int)(text)
+    if value == 0 or value < -1:
+        raise argparse.ArgumentTypeError(f"must be -1 (once per rollout) or >= 1, got {text!r}")
+    return value
 
 
 def study_table() -> str:
@@ -125,7 +137,9 @@ def build_parser() -> Parser:
         epilog="The study's settings (columns: total timesteps, envs, steps per env per rollout, minibatch, epochs, "
         "gamma, GAE lambda, learning rate and its schedule, initial clip range):\n" + study_table()
         + "\nNormalisation: Acrobot, BipedalWalker and the PyBullet tasks. PyBullet: time feature, 256,256 ReLU nets, "
-        "log-std init -2, no orthogonal init. Entropy coefficient: LunarLander 0.01, BipedalWalker 0.001.",
+        "gSDE (sample freq 4), log-std init -2, no orthogonal init. CarRacing: pixels through the Nature-CNN, gSDE "
+        "(sample freq 4), log-std init -2, no orthogonal init. Entropy coefficient: LunarLander 0.01, "
+        "BipedalWalker 0.001.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     run = parser.add_argument_group("task and clipping strategy")
@@ -160,7 +174,14 @@ def build_parser() -> Parser:
     model.add_argument("--net-arch", type=layer_sizes, help=f"hidden layers of the policy and value MLPs {task}")
     model.add_argument("--activation", choices=("tanh", "relu"), help=f"hidden activation {task}")
     model.add_argument("--ortho-init", action=argparse.BooleanOptionalAction, help=f"orthogonal initialisation {task}")
-    model.add_argument("--log-std-init", type=float, help=f"initial log std of Gaussian actions {task}")
+    model.add_argument("--log-std-init", type=float, help=f"initial log std of Gaussian actions (or of gSDE's "
+                       f"noise weights) {task}")
+    model.add_argument("--use-sde", action=argparse.BooleanOptionalAction,
+                       help=f"generalized state-dependent exploration (gSDE) instead of the diagonal Gaussian {task}")
+    model.add_argument("--sde-sample-freq", type=sde_sample_freq,
+                       help=f"gSDE: resample the noise weights every N env steps; -1: once per rollout {task}")
+    model.add_argument("--pixels", action=argparse.BooleanOptionalAction,
+                       help=f"RGB observations: grayscale, 64x64, 4 stacked frames, Nature-CNN {task}")
     model.add_argument("--normalize", action=argparse.BooleanOptionalAction,
                        help=f"running observation normalisation and reward scaling {task}")
     model.add_argument("--time-feature", action=argparse.BooleanOptionalAction,
@@ -174,6 +195,8 @@ def build_parser() -> Parser:
                     help="seconds between checkpoints; 0 writes one every iteration (default: 300)")
     io.add_argument("--eval-episodes", type=number(int, 0), default=10,
                     help="episodes of the deterministic policy after training; 0 skips it (default: 10)")
+    io.add_argument("--capture-video", action="store_true",
+                    help="record the evaluation episodes as MP4 files in RUN_DIR/videos (works headless)")
     io.add_argument("--checkpoint", type=Path, help="with --eval-only: the checkpoint to evaluate")
     io.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit, without training")
     io.add_argument("--device", default="cpu", help="torch device: cpu, cuda, cuda:N or auto (default: cpu, "
@@ -213,11 +236,14 @@ def resolve_config(args: argparse.Namespace) -> dict:
                          f"{', '.join(map(str, nearby_divisors(batch_size, config['minibatch_size'])))}")
     probe = gym.make(env_id)
     try:
-        env_lib.check_spaces(probe.observation_space, probe.action_space, env_id)
+        env_lib.check_spaces(probe.observation_space, probe.action_space, env_id, config["pixels"])
     except ValueError as error:
         raise UsageError(str(error)) from None
     finally:
         probe.close()
+    if config["use_sde"] and not isinstance(probe.action_space, gym.spaces.Box):
+        raise UsageError(f"--use-sde needs continuous (Box) actions; --env-id {env_id} has {probe.action_space}; "
+                         "pass --no-use-sde")
     return config
 
 
@@ -239,11 +265,11 @@ def resolve_device(name: str) -> torch.device:
 
 
 # ==============================================================================================================
-# 2. Networks: separate policy and value MLPs, and a swappable action head
+# 2. Networks: a feature extractor, separate policy and value MLPs, and a swappable action head
 # ==============================================================================================================
 
 
-def layer_init(layer: nn.Linear, gain: float, ortho_init: bool) -> nn.Linear:
+def layer_init(layer: nn.Module, gain: float, ortho_init: bool) -> nn.Module:
     """Orthogonal weights with the given gain and zero bias (SB3 / CleanRL), or torch's default init."""
     if ortho_init:
         nn.init.orthogonal_(layer.weight, gain)
@@ -252,13 +278,37 @@ def layer_init(layer: nn.Linear, gain: float, ortho_init: bool) -> nn.Linear:
 
 
 def mlp(in_dim: int, hidden: list[int], activation: str, ortho_init: bool) -> nn.Sequential:
-    """Hidden layers only; the heads that read the last layer's features are separate modules."""
+    """Hidden layers only (none: the identity); the heads that read the last layer's features are separate."""
     act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
     layers, last = [], in_dim
     for size in hidden:
         layers += [layer_init(nn.Linear(last, size), np.sqrt(2), ortho_init), act()]
         last = size
     return nn.Sequential(*layers)
+
+
+class NatureCNN(nn.Module):
+    """The DQN network of Mnih et al. (2015): conv 32 8×8/4, 64 4×4/2, 64 3×3/1, then fc 512, all ReLU.
+
+    Input: uint8 frames (N, C, H, W), scaled to [0, 1] here, so that rollouts store bytes, not floats.
+    """
+
+    def __init__(self, observation_space: gym.spaces.Box, ortho_init: bool, features_dim: int = 512):
+        super().__init__()
+        channels = observation_space.shape[0]
+        self.cnn = nn.Sequential(
+            layer_init(nn.Conv2d(channels, 32, 8, stride=4), np.sqrt(2), ortho_init), nn.ReLU(),
+            layer_init(nn.Conv2d(32, 64, 4, stride=2), np.sqrt(2), ortho_init), nn.ReLU(),
+            layer_init(nn.Conv2d(64, 64, 3, stride=1), np.sqrt(2), ortho_init), nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat_dim = self.cnn(torch.zeros(1, *observation_space.shape)).shape[1]
+        self.linear = nn.Sequential(layer_init(nn.Linear(flat_dim, features_dim), np.sqrt(2), ortho_init), nn.ReLU())
+        self.features_dim = features_dim
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.linear(self.cnn(obs.float() / 255.0))
 
 
 class CategoricalHead(nn.Module):
@@ -286,30 +336,101 @@ class DiagGaussianHead(nn.Module):
         return torch.distributions.Independent(normal, 1, validate_args=False)  # log-prob and entropy sum over dims
 
 
-class ActorCritic(nn.Module):
-    """π_θ(a|s) and V_φ(s), each with its own MLP (no shared layers, as in SB3's PPO for vector observations)."""
+class StateDependentNormal(torch.distributions.Independent):
+    """N(μ, diag(σ_eff²)) whose samples are μ + z·W_i, with the noise matrix W_i of the env that produced z."""
 
-    def __init__(self, observation_space, action_space, net_arch, activation, ortho_init, log_std_init):
+    def __init__(self, mean, std, latent, exploration_matrices):
+        super().__init__(torch.distributions.Normal(mean, std, validate_args=False), 1, validate_args=False)
+        self.latent, self.exploration_matrices = latent, exploration_matrices
+
+    def sample(self):
+        """One action per state, μ(s) + z·W (not a fresh Gaussian draw: that is the point of gSDE)."""
+        if self.latent.shape[0] != self.exploration_matrices.shape[0]:
+            raise RuntimeError(f"gSDE holds noise for {self.exploration_matrices.shape[0]} envs, got a batch of "
+                               f"{self.latent.shape[0]} states: call reset_noise(num_envs) first")
+        noise = torch.bmm(self.latent.unsqueeze(1), self.exploration_matrices).squeeze(1)
+        return self.mean + noise
+
+
+class GSDEHead(nn.Module):
+    """Generalized state-dependent exploration (Raffin et al. 2021), as Stable-Baselines3 implements it.
+
+    The noise is a linear function of the policy's last hidden features z (detached): ε(s) = z·W, with
+    W ~ N(0, σ²) of shape (latent_dim, action_dim), one W per env, held for `sde_sample_freq` steps (the rollout
+    calls `reset_noise`). σ = exp(log_std) is a learned (latent_dim, action_dim) matrix. Given s, a = μ(s) + z·W
+    is Gaussian with independent components of variance Σ_i z_i²·σ_ij², so
+        π(a|s) = N(μ(s), diag((z²)·σ²)),
+    plus 1e-6 on the variance (as SB3) so that all-zero ReLU features cannot make it degenerate. Exploration is
+    smooth in time: the same state gets the same perturbation until W is resampled.
+    """
+
+    def __init__(self, latent_dim: int, action_dim: int, ortho_init: bool, log_std_init: float):
         super().__init__()
-        obs_dim, latent_dim = observation_space.shape[0], net_arch[-1]
-        self.policy_net = mlp(obs_dim, net_arch, activation, ortho_init)
-        self.value_net = mlp(obs_dim, net_arch, activation, ortho_init)
+        self.mean = layer_init(nn.Linear(latent_dim, action_dim), 0.01, ortho_init)
+        self.log_std = nn.Parameter(torch.full((latent_dim, action_dim), float(log_std_init)))
+        self.register_buffer("exploration_matrices", torch.zeros(1, latent_dim, action_dim), persistent=False)
+
+    def reset_noise(self, num_envs: int) -> None:
+        """Draw a fresh W ~ N(0, σ²) for each of `num_envs` envs."""
+        std = self.log_std.detach().exp()
+        self.exploration_matrices = torch.normal(torch.zeros(num_envs, *std.shape, device=std.device), std)
+
+    def forward(self, latent):
+        features = latent.detach()  # the noise does not train the features (SB3's learn_features=False)
+        variance = (features**2) @ (self.log_std.exp() ** 2)
+        return StateDependentNormal(self.mean(latent), torch.sqrt(variance + 1e-6), features,
+                                    self.exploration_matrices)
+
+
+class ActorCritic(nn.Module):
+    """π_θ(a|s) and V_φ(s): a feature extractor, then separate policy and value MLPs and their heads.
+
+    Vector observations: the features are the observation itself (no shared layers, as SB3's MlpPolicy).
+    Images: a Nature-CNN whose features both heads share (as SB3's CnnPolicy).
+    """
+
+    def __init__(self, observation_space, action_space, net_arch, activation, ortho_init, log_std_init,
+                 use_sde=False):
+        super().__init__()
+        if len(observation_space.shape) == 3:
+            self.features = NatureCNN(observation_space, ortho_init)
+            features_dim = self.features.features_dim
+        else:
+            self.features, features_dim = nn.Identity(), observation_space.shape[0]
+        latent_dim = net_arch[-1] if net_arch else features_dim
+        self.policy_net = mlp(features_dim, net_arch, activation, ortho_init)
+        self.value_net = mlp(features_dim, net_arch, activation, ortho_init)
         self.value_head = layer_init(nn.Linear(latent_dim, 1), 1.0, ortho_init)
         if isinstance(action_space, gym.spaces.Discrete):
             self.action_head = CategoricalHead(latent_dim, int(action_space.n), ortho_init)
+        elif use_sde:
+            self.action_head = GSDEHead(latent_dim, action_space.shape[0], ortho_init, log_std_init)
         else:
             self.action_head = DiagGaussianHead(latent_dim, action_space.shape[0], ortho_init, log_std_init)
 
-    def value(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.value_head(self.value_net(obs)).squeeze(-1)
+    def forward(self, obs: torch.Tensor) -> tuple[torch.distributions.Distribution, torch.Tensor]:
+        """π(·|s) and V(s), computing the (possibly shared) features once."""
+        features = self.features(obs)
+        return self.action_head(self.policy_net(features)), self.value_head(self.value_net(features)).squeeze(-1)
 
-    def distribution(self, obs: torch.Tensor) -> torch.distributions.Distribution:
-        return self.action_head(self.policy_net(obs))
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.value_head(self.value_net(self.features(obs))).squeeze(-1)
+
+    def reset_noise(self, num_envs: int) -> None:
+        """gSDE: new exploration matrices; the other heads draw fresh noise at every step anyway."""
+        if isinstance(self.action_head, GSDEHead):
+            self.action_head.reset_noise(num_envs)
 
 
 def make_agent(config: dict, envs, device: torch.device) -> ActorCritic:
     return ActorCritic(envs.single_observation_space, envs.single_action_space, config["net_arch"],
-                       config["activation"], config["ortho_init"], config["log_std_init"]).to(device)
+                       config["activation"], config["ortho_init"], config["log_std_init"],
+                       config["use_sde"]).to(device)
+
+
+def obs_to_tensor(obs: np.ndarray, device) -> torch.Tensor:
+    """Images stay uint8 (the CNN scales them); everything else becomes float32."""
+    return torch.as_tensor(obs, dtype=torch.uint8 if obs.dtype == np.uint8 else torch.float32, device=device)
 
 
 def env_actions(actions: torch.Tensor, action_space: gym.Space) -> np.ndarray:
@@ -337,7 +458,8 @@ class RolloutBuffer:
             return torch.zeros((num_steps, num_envs, *shape), dtype=dtype, device=device)
 
         discrete = isinstance(action_space, gym.spaces.Discrete)
-        self.obs = zeros(*observation_space.shape)
+        image = observation_space.dtype == np.uint8
+        self.obs = zeros(*observation_space.shape, dtype=torch.uint8 if image else torch.float32)
         self.actions = zeros(dtype=torch.long) if discrete else zeros(*action_space.shape)
         self.logprobs = zeros()
         self.rewards = zeros()
@@ -347,24 +469,28 @@ class RolloutBuffer:
         self.last_values = torch.zeros(num_envs, device=device)  # V(s) of the observation after the last step
 
 
-def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, global_step: int, device):
+def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, global_step: int, device,
+                    sde_sample_freq: int = -1):
     """Fill `buffer` with num_steps steps of every env. Returns the next observation and the finished episodes.
 
     With SAME_STEP autoreset every step is a real transition: the observation returned for an env whose episode
     just ended is already the first of its next episode, and the ended episode's last observation is in
     infos["final_obs"]. Episodes are (global_step at their end, raw return, length).
+    gSDE's noise matrices are drawn at the start of the rollout and every `sde_sample_freq` steps (-1: never again).
     """
     num_steps, num_envs = buffer.rewards.shape
     episodes = []
     for step in range(num_steps):
+        if step == 0 or (sde_sample_freq > 0 and step % sde_sample_freq == 0):
+            agent.reset_noise(num_envs)
         global_step += num_envs
         with torch.no_grad():
-            dist = agent.distribution(next_obs)
+            dist, values = agent(next_obs)
             actions = dist.sample()
             buffer.obs[step] = next_obs
             buffer.actions[step] = actions
             buffer.logprobs[step] = dist.log_prob(actions)
-            buffer.values[step] = agent.value(next_obs)
+            buffer.values[step] = values
 
         obs, rewards, terminations, truncations, infos = envs.step(env_actions(actions, envs.single_action_space))
         buffer.rewards[step] = torch.as_tensor(rewards, dtype=torch.float32, device=device)
@@ -372,11 +498,11 @@ def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, 
         buffer.final_values[step] = 0.0
         truncated = np.flatnonzero(truncations & ~terminations)  # a termination wins when both are set
         if len(truncated):
-            final_obs = torch.as_tensor(np.stack(infos["final_obs"][truncated]), dtype=torch.float32, device=device)
+            final_obs = obs_to_tensor(np.stack(infos["final_obs"][truncated]), device)
             with torch.no_grad():
                 buffer.final_values[step, truncated] = agent.value(final_obs)
         episodes += [(global_step, ret, length) for _, ret, length in env_lib.finished_episodes(infos)]
-        next_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        next_obs = obs_to_tensor(obs, device)
 
     with torch.no_grad():
         buffer.last_values[:] = agent.value(next_obs)
@@ -430,8 +556,9 @@ def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_range:
 def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, config: dict) -> dict:
     """K epochs over shuffled minibatches of size M minimising  −L(θ) + c_v·MSE(V, returns) − c_e·entropy.
 
-    Returns the losses averaged over all minibatches, and `ratio_deviation`: mean |r − 1| (before clipping) over
-    the last epoch, the size of the policy change that the movavg strategy feeds on.
+    Returns TensorBoard tags and values: the losses averaged over all minibatches; losses/ratio_deviation, the mean
+    |r − 1| (before clipping) over the last epoch, the size of the policy change that the movavg strategy feeds on;
+    and for continuous actions policy/action_std, the mean std of the exploration noise (gSDE's σ_eff).
     """
     obs = buffer.obs.flatten(0, 1)
     actions = buffer.actions.flatten(0, 1)
@@ -439,11 +566,12 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
     advantages, returns = advantages.flatten(), returns.flatten()
     batch_size, minibatch_size = len(obs), config["minibatch_size"]
 
-    totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0}
+    totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0,
+              "action_std": 0.0}
     for _ in range(config["update_epochs"]):
         ratio_deviation = 0.0
         for indices in torch.randperm(batch_size, device=obs.device).split(minibatch_size):
-            dist = agent.distribution(obs[indices])
+            dist, values = agent(obs[indices])
             log_ratio = dist.log_prob(actions[indices]) - old_logprobs[indices]
             ratio = log_ratio.exp()
             minibatch_advantages = advantages[indices]
@@ -452,7 +580,7 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
                     minibatch_advantages.std() + 1e-8)
 
             policy_loss = -clipped_surrogate(ratio, minibatch_advantages, clip_range).mean()
-            value_loss = F.mse_loss(agent.value(obs[indices]), returns[indices])
+            value_loss = F.mse_loss(values, returns[indices])
             entropy = dist.entropy().mean()
             loss = policy_loss + config["vf_coef"] * value_loss - config["ent_coef"] * entropy
 
@@ -469,9 +597,14 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
                 totals["entropy"] += entropy.item()
                 totals["approx_kl"] += ((ratio - 1.0) - log_ratio).mean().item()  # KL(old‖new) estimator k3
                 totals["clipfrac"] += (deviation > clip_range).float().mean().item()
+                if isinstance(dist, torch.distributions.Independent):
+                    totals["action_std"] += dist.base_dist.scale.mean().item()
     num_minibatches = config["update_epochs"] * (batch_size // minibatch_size)
-    stats = {key: total / num_minibatches for key, total in totals.items()}
-    stats["ratio_deviation"] = ratio_deviation / batch_size
+    stats = {f"losses/{key}": totals[key] / num_minibatches
+             for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")}
+    stats["losses/ratio_deviation"] = ratio_deviation / batch_size
+    if isinstance(dist, torch.distributions.Independent):
+        stats["policy/action_std"] = totals["action_std"] / num_minibatches
     return stats
 
 
@@ -496,8 +629,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
     num_iterations = -(-total_timesteps // batch_size)  # at least T steps, as Stable-Baselines3
 
     env_state = checkpoint_env_state(checkpoint)
-    envs = env_lib.make_vec_env(config["env_id"], config["num_envs"], config["time_feature"], config["normalize"],
-                                config["gamma"], options.vector_env, env_state)
+    envs = env_lib.make_vec_env(config, config["num_envs"], options.vector_env, env_state)
     agent = make_agent(config, envs, device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5)
     schedule = make_clip_schedule(config["clip_schedule"], config["clip_init"], config["clip_end"],
@@ -506,7 +638,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
     global_step, iteration = 0, 0
     if checkpoint is None:
         obs, _ = envs.reset(seed=config["seed"])
-        next_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+        next_obs = obs_to_tensor(obs, device)
     else:
         agent.load_state_dict(checkpoint["agent"])
         optimizer.load_state_dict(checkpoint["optimizer"])
@@ -517,7 +649,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
             next_obs = checkpoint["next_obs"].to(device)
         else:  # the envs could not be saved: new episodes, seeded from the run's seed and the step
             obs, _ = envs.reset(seed=config["seed"] + global_step)
-            next_obs = torch.as_tensor(obs, dtype=torch.float32, device=device)
+            next_obs = obs_to_tensor(obs, device)
         if config["normalize"]:
             envs.load_state_dict(checkpoint["normalization"])
             if env_state is None:
@@ -552,7 +684,8 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
     try:
         while iteration < num_iterations:
             iteration += 1
-            next_obs, episodes = collect_rollout(envs, agent, buffer, next_obs, global_step, device)
+            next_obs, episodes = collect_rollout(envs, agent, buffer, next_obs, global_step, device,
+                                                 config["sde_sample_freq"])
             global_step += batch_size
 
             # ε_t and the learning rate for this update: progress t includes the rollout just collected (SPEC §2).
@@ -566,7 +699,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
             advantages, returns = compute_gae(buffer.rewards, buffer.values, bootstrap_values(buffer), buffer.dones,
                                               config["gamma"], config["gae_lambda"])
             stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, config)
-            schedule.observe(stats["ratio_deviation"])
+            schedule.observe(stats["losses/ratio_deviation"])
 
             for step, ret, length in episodes:
                 episodes_csv.writerow([step, ret, length])
@@ -577,8 +710,8 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
             writer.add_scalar("charts/clip_range", clip_range, global_step)
             writer.add_scalar("charts/learning_rate", learning_rate, global_step)
             writer.add_scalar("charts/SPS", sps, global_step)
-            for key, value in stats.items():
-                writer.add_scalar(f"losses/{key}", value, global_step)
+            for tag, value in stats.items():
+                writer.add_scalar(tag, value, global_step)
             writer.add_scalar("losses/explained_variance",
                               explained_variance(buffer.values.flatten(), returns.flatten()), global_step)
             episodes_file.flush()
@@ -649,7 +782,7 @@ class StopRequest:
 # 7. Run directory: config, checkpoints, resume, evaluation
 # ==============================================================================================================
 
-RUN_FILES = ("checkpoint.pt", "config.json", "episodes.csv", "eval.json")
+RUN_FILES = ("checkpoint.pt", "config.json", "episodes.csv", "eval.json", "videos")
 
 
 def package_versions() -> dict:
@@ -716,18 +849,19 @@ def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
         raise UsageError(f"--run-dir {run_dir} already holds {status}; pass --resume to continue it or --overwrite "
                          "to replace it")
     for name in existing:
-        (run_dir / name).unlink()
+        path = run_dir / name
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
     run_dir.mkdir(parents=True, exist_ok=True)
 
 
-def evaluate(state: dict, episodes: int, device: torch.device) -> dict:
+def evaluate(state: dict, episodes: int, device: torch.device, video_dir: Path | None = None) -> dict:
     """Raw returns of `episodes` episodes of a checkpoint's deterministic policy (the mode of π), on a fresh env.
 
     The observation statistics are the training run's, frozen: evaluation must not adapt them. The env is seeded
-    apart from the training envs (seed + 1,000,000).
+    apart from the training envs (seed + 1,000,000). With `video_dir`, each episode is recorded there as an MP4.
     """
     config = state["config"]
-    envs = env_lib.make_vec_env(config["env_id"], 1, config["time_feature"], config["normalize"], config["gamma"])
+    envs = env_lib.make_vec_env(config, 1, video_dir=video_dir, video_episodes=episodes)
     if config["normalize"]:
         envs.load_statistics(state["normalization"])
         envs.training = False
@@ -737,14 +871,15 @@ def evaluate(state: dict, episodes: int, device: torch.device) -> dict:
     returns = []
     while len(returns) < episodes:
         with torch.no_grad():
-            actions = agent.distribution(torch.as_tensor(obs, dtype=torch.float32, device=device)).mode
+            actions = agent(obs_to_tensor(obs, device))[0].mode
         obs, _, _, _, infos = envs.step(env_actions(actions, envs.single_action_space))
         returns += [ret for _, ret, _ in env_lib.finished_episodes(infos)]
     envs.close()
     result = {"global_step": state["global_step"], "episodes": len(returns), "mean_return": float(np.mean(returns)),
               "std_return": float(np.std(returns)), "returns": returns}
     print(f"evaluation of {config['env_id']} at step {state['global_step']:,}: {len(returns)} episodes, "
-          f"return {result['mean_return']:.1f} ± {result['std_return']:.1f}")
+          f"return {result['mean_return']:.1f} ± {result['std_return']:.1f}"
+          + (f"; videos in {video_dir}" if video_dir else ""))
     return result
 
 
@@ -761,7 +896,8 @@ def main(argv: list[str] | None = None) -> int:
             if options.checkpoint is None:
                 raise UsageError("--eval-only needs --checkpoint PATH")
             state = load_checkpoint(options.checkpoint, "--checkpoint")
-            evaluate(state, max(options.eval_episodes, 1), device)
+            video_dir = options.checkpoint.parent / "videos" if options.capture_video else None
+            evaluate(state, max(options.eval_episodes, 1), device, video_dir)
             return 0
 
         checkpoint = None
@@ -800,7 +936,7 @@ def main(argv: list[str] | None = None) -> int:
     if not state["finished"]:
         return 130
     if options.eval_episodes > 0:
-        result = evaluate(state, options.eval_episodes, device)
+        result = evaluate(state, options.eval_episodes, device, run_dir / "videos" if options.capture_video else None)
         (run_dir / "eval.json").write_text(json.dumps(result, indent=2))
         with SummaryWriter(str(run_dir)) as writer:
             writer.add_scalar("eval/mean_return", result["mean_return"], state["global_step"])

@@ -12,10 +12,15 @@ from envs import RunningMeanStd, TimeFeature, VecNormalize
 GAMMA = 0.99
 
 
+def pendulum(num_envs, normalize):
+    config = {"env_id": "Pendulum-v1", "time_feature": False, "pixels": False, "normalize": normalize, "gamma": GAMMA}
+    return env_lib.make_vec_env(config, num_envs)
+
+
 def record(num_envs=4, steps=300, seed=0):
     """A raw and a normalised Pendulum vector env driven by the same seeded actions, side by side."""
-    raw = env_lib.make_vec_env("Pendulum-v1", num_envs, False, False, GAMMA)
-    normalised = env_lib.make_vec_env("Pendulum-v1", num_envs, False, True, GAMMA)
+    raw = pendulum(num_envs, False)
+    normalised = pendulum(num_envs, True)
     actions = np.random.default_rng(seed).uniform(-2, 2, (steps, num_envs, 1)).astype(np.float32)
     raw_obs, _ = raw.reset(seed=seed)
     norm_obs, _ = normalised.reset(seed=seed)
@@ -74,8 +79,8 @@ def test_reward_scaling_clips():
 
 def test_final_observation_is_normalised_too():
     # V(final obs) bootstraps a truncated episode, so the final obs must be scaled like every other input of V.
-    raw = env_lib.make_vec_env("Pendulum-v1", 1, False, False, GAMMA)
-    normalised = env_lib.make_vec_env("Pendulum-v1", 1, False, True, GAMMA)
+    raw = pendulum(1, False)
+    normalised = pendulum(1, True)
     raw.reset(seed=2)
     normalised.reset(seed=2)
     action = np.full((1, 1), 0.5, np.float32)
@@ -95,7 +100,7 @@ def test_statistics_frozen_and_restored_through_a_checkpoint(tmp_path):
     torch.save({"normalization": trained.state_dict()}, path)
     state = torch.load(path, weights_only=True)["normalization"]
 
-    evaluation = env_lib.make_vec_env("Pendulum-v1", 4, False, True, GAMMA)
+    evaluation = pendulum(4, True)
     evaluation.load_statistics(state)
     evaluation.training = False
     obs, _ = evaluation.reset(seed=5)
