@@ -57,6 +57,7 @@ DEFAULT_SETTINGS = {
     "use_sde": False,
     "sde_sample_freq": -1,
     "pixels": False,
+    "max_episode_steps": None,  # None: the time limit the env is registered with
 }
 
 # PyBullet tasks (SPEC §5 †).
@@ -307,8 +308,8 @@ class VecNormalize(VectorWrapper):
 # --------------------------------------------------------------------------------------------------------------
 
 
-def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, video_dir: Path | None = None,
-             video_episodes: int = 0):
+def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, max_episode_steps: int | None = None,
+             video_dir: Path | None = None, video_episodes: int = 0):
     """A thunk building one sub-env (for the vector env constructors).
 
     With `video_dir`, the first `video_episodes` episodes are recorded as MP4 files there.
@@ -317,7 +318,7 @@ def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, vide
     def thunk():
         if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is for the trainer,
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # which stops cleanly and closes the workers itself
-        env = gym.make(env_id, render_mode="rgb_array" if video_dir else None)
+        env = gym.make(env_id, max_episode_steps=max_episode_steps, render_mode="rgb_array" if video_dir else None)
         if video_dir:  # off-screen frames from env.render(), encoded by moviepy; no display needed
             env = gym.wrappers.RecordVideo(env, str(video_dir), name_prefix="eval", disable_logger=True,
                                            episode_trigger=lambda episode: episode < video_episodes)
@@ -333,7 +334,7 @@ def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, vide
 
 def make_vec_env(config: dict, num_envs: int, vector_env: str = "sync", env_state: bytes | None = None,
                  video_dir: Path | None = None, video_episodes: int = 0):
-    """The vector env of a run's config (env_id, time_feature, pixels, normalize, gamma).
+    """The vector env of a run's config (env_id, time_feature, pixels, max_episode_steps, normalize, gamma).
 
     `env_state` (from `env_state()`) restores the sub-envs mid-episode on resume.
     """
@@ -342,8 +343,8 @@ def make_vec_env(config: dict, num_envs: int, vector_env: str = "sync", env_stat
         envs = SyncVectorEnv([lambda env=env: env for env in sub_envs], autoreset_mode=AutoresetMode.SAME_STEP)
     else:
         vector_cls = SyncVectorEnv if vector_env == "sync" else AsyncVectorEnv
-        env_fns = [make_env(config["env_id"], config["time_feature"], config["pixels"], video_dir, video_episodes)
-                   for _ in range(num_envs)]
+        env_fns = [make_env(config["env_id"], config["time_feature"], config["pixels"], config["max_episode_steps"],
+                            video_dir, video_episodes) for _ in range(num_envs)]
         envs = vector_cls(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
     return VecNormalize(envs, config["gamma"]) if config["normalize"] else envs
 

@@ -180,6 +180,8 @@ def build_parser() -> Parser:
                        help=f"generalized state-dependent exploration (gSDE) instead of the diagonal Gaussian {task}")
     model.add_argument("--sde-sample-freq", type=sde_sample_freq,
                        help=f"gSDE: resample the noise weights every N env steps; -1: once per rollout {task}")
+    model.add_argument("--max-episode-steps", type=number(int, 1),
+                       help="time limit of an episode (default: the one the env is registered with)")
     model.add_argument("--pixels", action=argparse.BooleanOptionalAction,
                        help=f"RGB observations: grayscale, 64x64, 4 stacked frames, Nature-CNN {task}")
     model.add_argument("--normalize", action=argparse.BooleanOptionalAction,

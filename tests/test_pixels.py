@@ -1,0 +1,165 @@
+"""CarRacing from pixels (SPEC §4): the frame pipeline on real steps, the Nature-CNN, and short runs."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import envs as env_lib
+import ppo_clip
+from ppo_clip import ActorCritic, NatureCNN
+
+BT709 = np.array([0.2125, 0.7154, 0.0721])
+
+
+def area_resize(image, size):
+    """Area interpolation written out: each output pixel is the overlap-weighted mean of the input pixels under it."""
+
+    def weights(n_in, n_out):
+        scale = n_in / n_out
+        matrix = np.zeros((n_out, n_in))
+        for i in range(n_out):
+            start, end = i * scale, (i + 1) * scale
+            for k in range(int(np.floor(start)), int(np.ceil(end))):
+                matrix[i, k] = (min(end, k + 1) - max(start, k)) / scale
+        return matrix
+
+    return weights(image.shape[0], size) @ image @ weights(image.shape[1], size).T
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Raw RGB frames and pipeline observations of CarRacing, from two envs with the same seed and actions."""
+    raw = gym.make("CarRacing-v3")
+    piped = env_lib.pixel_pipeline(gym.make("CarRacing-v3"))
+    actions = np.random.default_rng(0).uniform([-1, 0, 0], [1, 1, 0.2], (60, 3)).astype(np.float32)
+    raw_frames, observations = [raw.reset(seed=4)[0]], [piped.reset(seed=4)[0]]
+    for action in actions:
+        raw_frames.append(raw.step(action)[0])
+        observations.append(piped.step(action)[0])
+    raw.close()
+    piped.close()
+    return raw_frames, observations, piped.observation_space
+
+
+def test_shape_and_dtype(frames):
+    raw_frames, observations, space = frames
+    assert raw_frames[0].shape == (96, 96, 3)
+    assert space == gym.spaces.Box(0, 255, (4, 64, 64), np.uint8)
+    assert all(obs.shape == (4, 64, 64) and obs.dtype == np.uint8 for obs in observations)
+
+
+def test_grayscale_and_resize_values(frames):
+    raw_frames, observations, _ = frames
+    for raw, obs in zip(raw_frames[-10:], observations[-10:], strict=True):
+        gray = np.sum(raw * BT709, axis=-1).astype(np.uint8)  # luma, truncated to bytes
+        expected = area_resize(gray.astype(np.float64), 64)
+        assert np.abs(obs[-1].astype(np.float64) - expected).max() <= 1.0  # OpenCV rounds; we compare unrounded
+    assert observations[-1][-1].std() > 10  # a real picture, not a blank frame
+
+
+def test_stacking_order_and_padding_at_reset(frames):
+    _, observations, _ = frames
+    first = observations[0]
+    assert np.all(first[:3] == 0) and first[3].any()  # black padding before the first frame
+    second = observations[1]
+    assert np.all(second[:2] == 0) and np.array_equal(second[2], first[3])
+    for previous, current in zip(observations[:-1], observations[1:], strict=True):
+        assert np.array_equal(current[:3], previous[1:])  # oldest first, newest last
+    assert not np.array_equal(observations[-1][3], observations[-2][3])
+
+
+def test_nature_cnn_shapes():
+    space = gym.spaces.Box(0, 255, (4, 64, 64), np.uint8)
+    cnn = NatureCNN(space, ortho_init=False)
+    frames = torch.randint(0, 256, (5, 4, 64, 64), dtype=torch.uint8)
+    shapes = []
+    x = frames.float() / 255
+    for layer in cnn.cnn:
+        x = layer(x)
+        if isinstance(layer, torch.nn.Conv2d):
+            shapes.append(tuple(x.shape[1:]))
+    assert shapes == [(32, 15, 15), (64, 6, 6), (64, 4, 4)]
+    assert cnn(frames).shape == (5, 512)
+    assert NatureCNN(gym.spaces.Box(0, 255, (4, 84, 84), np.uint8), True)(torch.zeros(2, 4, 84, 84)).shape == (2, 512)
+
+    agent = ActorCritic(space, gym.spaces.Box(-1, 1, (3,), np.float32), [], "tanh", False, -2.0, use_sde=True)
+    agent.reset_noise(5)
+    dist, value = agent(frames)
+    assert dist.sample().shape == (5, 3) and dist.log_prob(dist.mean).shape == (5,) and value.shape == (5,)
+    assert agent.action_head.log_std.shape == (512, 3)  # gSDE reads the CNN's 512 features
+    # One CNN, shared by both heads, which read its features directly (net_arch none).
+    assert isinstance(agent.features, NatureCNN)
+    assert not list(agent.policy_net.parameters()) and not list(agent.value_net.parameters())
+
+
+def test_carracing_study_settings():
+    config = ppo_clip.resolve_config(ppo_clip.build_parser().parse_args(["--env-id", "CarRacing-v0"]))
+    expected = dict(env_id="CarRacing-v3", total_timesteps=1_000_000, num_envs=8, num_steps=512, minibatch_size=128,
+                    update_epochs=20, gamma=0.99, gae_lambda=0.9, learning_rate=3e-5, pixels=True, use_sde=True,
+                    sde_sample_freq=4, log_std_init=-2.0, ortho_init=False, clip_init=0.4, net_arch=[])
+    assert {key: config[key] for key in expected} == expected
+
+
+def test_image_env_without_pixels_is_refused(cli):
+    code, _, err = cli("--env-id", "CarRacing-v3", "--no-pixels")
+    assert code != 0 and "--pixels" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def carracing_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("carracing") / "run"
+    code = ppo_clip.main(["--env-id", "CarRacing-v3", "--num-envs", "2", "--num-steps", "40", "--minibatch-size",
+                          "40", "--update-epochs", "2", "--total-timesteps", "160", "--max-episode-steps", "30",
+                          "--eval-episodes", "0", "--run-dir", str(run_dir)])
+    assert code == 0
+    return run_dir
+
+
+def test_short_carracing_run_writes_episodes_and_checkpoint(carracing_run):
+    rows = (carracing_run / "episodes.csv").read_text().splitlines()[1:]
+    assert len(rows) >= 4 and all(row.split(",")[2] == "30" for row in rows)
+    state = torch.load(carracing_run / "checkpoint.pt", weights_only=True)
+    assert state["finished"] and state["global_step"] == 160
+    assert state["agent"]["features.cnn.0.weight"].shape == (32, 4, 8, 8)
+    assert state["agent"]["action_head.log_std"].shape == (512, 3)
+
+
+def test_eval_only_on_a_carracing_checkpoint(carracing_run, cli):
+    code, out, err = cli("--eval-only", "--checkpoint", carracing_run / "checkpoint.pt", "--eval-episodes", "2")
+    assert code == 0, err
+    assert "2 episodes, return" in out
+
+
+def test_short_hopper_run_with_gsde(tmp_path, cli):
+    run_dir = tmp_path / "hopper"
+    code, _, err = cli("--env-id", "HopperBulletEnv-v0", "--num-envs", "2", "--num-steps", "128", "--minibatch-size",
+                       "64", "--update-epochs", "2", "--total-timesteps", "512", "--eval-episodes", "0",
+                       "--run-dir", run_dir)
+    assert code == 0, err
+    assert json.loads((run_dir / "config.json").read_text())["use_sde"] is True
+    assert len((run_dir / "episodes.csv").read_text().splitlines()) > 1
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["finished"] and state["agent"]["action_head.log_std"].shape == (256, 3)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir))
+    events.Reload()
+    noise = [event.value for event in events.Scalars("policy/action_std")]
+    assert len(noise) == 2 and all(0 < value < 1 for value in noise)  # log_std_init −2: σ = 0.135 per weight
+
+
+def test_no_use_sde_falls_back_to_the_diagonal_gaussian(tmp_path, cli):
+    run_dir = tmp_path / "hopper"
+    code, _, err = cli("--env-id", "HopperBulletEnv-v0", "--no-use-sde", "--num-envs", "2", "--num-steps", "64",
+                       "--minibatch-size", "64", "--update-epochs", "1", "--total-timesteps", "128",
+                       "--eval-episodes", "0", "--run-dir", run_dir)
+    assert code == 0, err
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["agent"]["action_head.log_std"].shape == (3,)
+
+
+def test_use_sde_needs_continuous_actions(cli):
+    code, _, err = cli("--env-id", "CartPole-v1", "--use-sde")
+    assert code != 0 and "--use-sde" in err and "--no-use-sde" in err
