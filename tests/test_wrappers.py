@@ -13,7 +13,7 @@ GAMMA = 0.99
 
 
 def pendulum(num_envs, normalize):
-    config = {"env_id": "Pendulum-v1", "time_feature": False, "pixels": False, "normalize": normalize, "gamma": GAMMA}
+    config = {**env_lib.task_settings("Pendulum-v1"), "env_id": "Pendulum-v1", "normalize": normalize, "gamma": GAMMA}
     return env_lib.make_vec_env(config, num_envs)
 
 
@@ -137,3 +137,30 @@ def test_time_feature_on_pybullet_hopper():
         obs, *_ = env.step(env.action_space.sample())
         assert obs[-1] == pytest.approx(1 - k / 1000)
     env.close()
+
+
+def test_evaluation_uses_the_checkpoint_statistics_frozen(tmp_path, monkeypatch):
+    import ppo_clip
+
+    run_dir = tmp_path / "acrobot"
+    assert ppo_clip.main(["--env-id", "Acrobot-v1", "--num-envs", "2", "--num-steps", "64", "--total-timesteps",
+                          "256", "--eval-episodes", "0", "--run-dir", str(run_dir)]) == 0
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    saved = state["normalization"]["obs_rms"]
+    assert saved["count"] > 256  # the training run's statistics, not a fresh start
+
+    def refuse_update(self, batch):
+        raise AssertionError("evaluation updated the normalisation statistics")
+
+    seen = []
+    normalize_obs = VecNormalize.normalize_obs
+
+    def spy(self, obs):
+        seen.append((self.obs_rms.mean.tolist(), self.obs_rms.count))
+        return normalize_obs(self, obs)
+
+    monkeypatch.setattr(RunningMeanStd, "update", refuse_update)
+    monkeypatch.setattr(VecNormalize, "normalize_obs", spy)
+    result = ppo_clip.evaluate(state, 2, torch.device("cpu"))
+    assert result["episodes"] == 2
+    assert seen and all(mean == pytest.approx(saved["mean"]) and count == saved["count"] for mean, count in seen)
