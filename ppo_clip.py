@@ -836,18 +836,27 @@ def default_run_dir(env_id: str | None, schedule: str | None, seed: int | None) 
     return Path("runs") / f"{env_id}__{schedule}__{RUN_DEFAULTS['seed'] if seed is None else seed}"
 
 
+def run_files(run_dir: Path) -> list[str]:
+    return [name for name in RUN_FILES if (run_dir / name).exists()] + [
+        path.name for path in run_dir.glob("events.out.tfevents.*")]
+
+
+def run_status(run_dir: Path) -> str:
+    """'finished', 'interrupted' (a checkpoint to --resume from), 'started' (files but no readable checkpoint:
+    stopped before its first checkpoint, or damaged) or 'absent'. Used by run_all.sh and report.py."""
+    if (run_dir / "checkpoint.pt").exists():
+        try:
+            return "finished" if load_checkpoint(run_dir / "checkpoint.pt", "--run-dir")["finished"] else "interrupted"
+        except UsageError:
+            return "started"
+    return "started" if run_files(run_dir) else "absent"
+
+
 def prepare_run_dir(run_dir: Path, overwrite: bool) -> None:
     """Refuse a directory that holds a run, unless --overwrite, which removes that run's files (and only those)."""
-    existing = [name for name in RUN_FILES if (run_dir / name).exists()] + [
-        path.name for path in run_dir.glob("events.out.tfevents.*")]
+    existing = run_files(run_dir)
     if existing and not overwrite:
-        finished = None
-        if (run_dir / "checkpoint.pt").exists():
-            try:
-                finished = load_checkpoint(run_dir / "checkpoint.pt", "--run-dir")["finished"]
-            except UsageError:
-                pass
-        status = {True: "a finished run", False: "an interrupted run", None: "a run"}[finished]
+        status = {"finished": "a finished run", "interrupted": "an interrupted run"}.get(run_status(run_dir), "a run")
         raise UsageError(f"--run-dir {run_dir} already holds {status}; pass --resume to continue it or --overwrite "
                          "to replace it")
     for name in existing:

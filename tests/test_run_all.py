@@ -1,0 +1,168 @@
+"""run_all.sh: the grid, its filters, skipping finished runs, resuming interrupted ones, and Slurm."""
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from conftest import ROOT
+from test_resume import checkpoint_step, finish, wait_until
+
+ENVS = ["CartPole-v1", "Pendulum-v1", "Acrobot-v1", "LunarLanderContinuous-v3", "BipedalWalker-v3", "CarRacing-v3",
+        "HopperBulletEnv-v0", "Walker2DBulletEnv-v0", "HalfCheetahBulletEnv-v0"]
+SCHEDULES = ["constant", "linear", "exponential", "zshape", "movavg"]
+
+
+def run_all(*args, timeout=600):
+    return subprocess.run(["bash", str(ROOT / "run_all.sh"), "--python", sys.executable, *map(str, args)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def dry_run(out, *args):
+    result = run_all("--dry-run", "--out", out, *args)
+    assert result.returncode == 0, result.stderr
+    return result.stdout.splitlines()
+
+
+def flag(command, name):
+    words = command.split()
+    return words[words.index(name) + 1] if name in words else None
+
+
+def test_full_grid_is_225_distinct_commands(tmp_path):
+    commands = dry_run(tmp_path / "grid")
+    assert len(commands) == 225 == len(set(commands))
+    assert all(f"{sys.executable} {ROOT / 'ppo_clip.py'} " in command for command in commands)
+    grid = {(flag(c, "--env-id"), flag(c, "--clip-schedule"), flag(c, "--seed")) for c in commands}
+    assert grid == {(e, s, str(n)) for e in ENVS for s in SCHEDULES for n in range(1, 6)}
+    assert all(flag(c, "--run-dir") == str(tmp_path / "grid" / f"{flag(c, '--env-id')}__{flag(c, '--clip-schedule')}"
+                                            f"__{flag(c, '--seed')}") for c in commands)
+    assert all(flag(c, "--total-timesteps") is None for c in commands)  # the study's budgets, from envs.py
+    assert not (tmp_path / "grid").exists()  # a dry run writes nothing
+
+
+def test_filters(tmp_path):
+    commands = dry_run(tmp_path, "--envs", "Acrobot-v1,HopperBulletEnv-v0", "--schedules", "zshape", "--seeds", "3,7")
+    assert sorted((flag(c, "--env-id"), flag(c, "--clip-schedule"), flag(c, "--seed")) for c in commands) == [
+        ("Acrobot-v1", "zshape", "3"), ("Acrobot-v1", "zshape", "7"),
+        ("HopperBulletEnv-v0", "zshape", "3"), ("HopperBulletEnv-v0", "zshape", "7")]
+    assert len(dry_run(tmp_path, "--envs", "CarRacing-v3")) == 25
+    assert len(dry_run(tmp_path, "--schedules", "movavg,linear")) == 90
+    assert len(dry_run(tmp_path, "--seeds", "1")) == 45
+
+
+def test_timesteps_scale(tmp_path):
+    commands = dry_run(tmp_path, "--timesteps-scale", "0.01", "--seeds", "1", "--schedules", "constant")
+    budgets = {flag(c, "--env-id"): int(flag(c, "--total-timesteps")) for c in commands}
+    assert budgets["CartPole-v1"] == 1000 and budgets["HopperBulletEnv-v0"] == 10_000
+    assert budgets["Walker2DBulletEnv-v0"] == 20_000 and budgets["Acrobot-v1"] == 2000
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--envs", "CartPole-v1,Pong-v5"], ["--envs", "Pong-v5", "CartPole-v1", "HalfCheetahBulletEnv-v0"]),
+    (["--schedules", "cosine"], ["--schedules", "cosine", "movavg"]),
+    (["--seeds", "1,two"], ["--seeds", "two", "integer"]),
+    (["--jobs", "0"], ["--jobs", "positive integer"]),
+    (["--launcher", "pbs"], ["--launcher", "local, slurm"]),
+    (["--timesteps-scale", "0"], ["--timesteps-scale", "> 0"]),
+    (["--partition", "cpu"], ["--launcher slurm"]),
+    (["--frobnicate"], ["--frobnicate"]),
+])
+def test_bad_options(args, words, tmp_path):
+    result = run_all("--out", tmp_path / "out", *args)
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert all(word in result.stderr for word in words)
+    assert not (tmp_path / "out").exists()
+
+
+def test_finished_runs_are_skipped_and_interrupted_ones_resumed(tmp_path):
+    out = tmp_path / "grid"
+    grid = ["--out", out, "--envs", "CartPole-v1", "--schedules", "constant,linear", "--seeds", "1",
+            "--timesteps-scale", "0.2", "--jobs", "2"]
+    result = run_all(*grid)
+    assert result.returncode == 0, result.stderr
+    assert (out / "report" / "metric_II.md").exists()
+    finished = (out / "CartPole-v1__constant__1" / "checkpoint.pt").read_bytes()
+
+    # Interrupt the linear run half way (as a lost node or Ctrl-C would), and leave a third run that stopped before
+    # its first checkpoint.
+    shutil.rmtree(out / "CartPole-v1__linear__1")
+    [command] = [c for c in dry_run(out, *grid[2:]) if "linear" in c]
+    process = subprocess.Popen(command.split() + ["--checkpoint-interval", "0"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    wait_until(lambda: checkpoint_step(out / "CartPole-v1__linear__1") >= 2048, process)
+    process.send_signal(signal.SIGTERM)
+    assert finish(process)[0] == 130
+    interrupted_at = checkpoint_step(out / "CartPole-v1__linear__1")
+    started = out / "CartPole-v1__zshape__1"
+    started.mkdir()
+    (started / "config.json").write_text("{}")
+
+    grid[5] = "constant,linear,zshape"
+    commands = dry_run(out, *grid[2:])
+    assert len(commands) == 2  # constant is finished: skipped
+    assert [c for c in commands if "linear" in c][0].endswith(" --resume")
+    assert [c for c in commands if "zshape" in c][0].endswith(" --overwrite")
+
+    result = run_all(*grid)
+    assert result.returncode == 0, result.stderr
+    assert "2 runs to make, 1 finished runs skipped" in result.stderr
+    assert (out / "CartPole-v1__constant__1" / "checkpoint.pt").read_bytes() == finished
+    for schedule in ("linear", "zshape"):
+        state = torch.load(out / f"CartPole-v1__{schedule}__1" / "checkpoint.pt", weights_only=True)
+        assert state["finished"] and state["global_step"] >= 20_000
+    log = (out / "logs" / "CartPole-v1__linear__1.log").read_text()
+    assert "--resume" in log and interrupted_at < 20_000
+    steps = [int(line.split(",")[0]) for line in
+             (out / "CartPole-v1__linear__1" / "episodes.csv").read_text().splitlines()[1:]]
+    assert steps == sorted(steps) and steps[-1] > interrupted_at
+    assert "missing or incomplete" not in result.stdout
+
+
+def slurm_available():
+    if shutil.which("sbatch") is None:
+        return False
+    return subprocess.run(["sinfo", "-h"], capture_output=True).returncode == 0
+
+
+requires_slurm = pytest.mark.skipif(
+    not slurm_available() and not os.environ.get("REQUIRE_SLURM"),
+    reason="no Slurm cluster here (.ci/start-slurm.sh starts one; CI sets REQUIRE_SLURM=1)",
+)
+
+
+@requires_slurm
+def test_slurm_array_with_wait(tmp_path):
+    out = tmp_path / "slurm"
+    result = run_all("--launcher", "slurm", "--wait", "--out", out, "--envs", "CartPole-v1", "--schedules",
+                     "constant,linear", "--seeds", "1,2", "--timesteps-scale", "0.01", "--jobs", "2",
+                     "--time", "00:10:00", "--sbatch-args", "--job-name=ppo-test")
+    assert result.returncode == 0, result.stderr + result.stdout
+    assert "Slurm array" in result.stderr
+    for schedule in ("constant", "linear"):
+        for seed in (1, 2):
+            state = torch.load(out / f"CartPole-v1__{schedule}__{seed}" / "checkpoint.pt", weights_only=True)
+            assert state["finished"]
+    assert len(list((out / "logs").glob("slurm-*_*.out"))) == 4  # one array task per run
+    assert (out / "report" / "report.md").read_text().count("| CartPole-v1 |") >= 2
+
+
+@requires_slurm
+def test_slurm_report_job_runs_after_the_array(tmp_path):
+    out = tmp_path / "slurm"
+    result = run_all("--launcher", "slurm", "--out", out, "--envs", "CartPole-v1", "--schedules", "zshape",
+                     "--seeds", "1,2", "--timesteps-scale", "0.01")
+    assert result.returncode == 0, result.stderr
+    assert "report job" in result.stderr
+    deadline = time.time() + 300
+    while not (out / "report" / "report.md").exists():
+        assert time.time() < deadline, "the report job did not run"
+        time.sleep(1)
+    for seed in (1, 2):
+        assert torch.load(out / f"CartPole-v1__zshape__{seed}" / "checkpoint.pt", weights_only=True)["finished"]
