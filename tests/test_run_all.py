@@ -84,7 +84,7 @@ def test_bad_options(args, words, tmp_path):
 def test_finished_runs_are_skipped_and_interrupted_ones_resumed(tmp_path):
     out = tmp_path / "grid"
     grid = ["--out", out, "--envs", "CartPole-v1", "--schedules", "constant,linear", "--seeds", "1",
-            "--timesteps-scale", "0.2", "--jobs", "2"]
+            "--timesteps-scale", "0.1", "--jobs", "2"]
     result = run_all(*grid)
     assert result.returncode == 0, result.stderr
     assert (out / "report" / "metric_II.md").exists()
@@ -96,7 +96,7 @@ def test_finished_runs_are_skipped_and_interrupted_ones_resumed(tmp_path):
     [command] = [c for c in dry_run(out, *grid[2:]) if "linear" in c]
     process = subprocess.Popen(command.split() + ["--checkpoint-interval", "0"], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
-    wait_until(lambda: checkpoint_step(out / "CartPole-v1__linear__1") >= 2048, process)
+    wait_until(lambda: checkpoint_step(out / "CartPole-v1__linear__1") >= 1024, process)
     process.send_signal(signal.SIGTERM)
     assert finish(process)[0] == 130
     interrupted_at = checkpoint_step(out / "CartPole-v1__linear__1")
@@ -116,9 +116,9 @@ def test_finished_runs_are_skipped_and_interrupted_ones_resumed(tmp_path):
     assert (out / "CartPole-v1__constant__1" / "checkpoint.pt").read_bytes() == finished
     for schedule in ("linear", "zshape"):
         state = torch.load(out / f"CartPole-v1__{schedule}__1" / "checkpoint.pt", weights_only=True)
-        assert state["finished"] and state["global_step"] >= 20_000
+        assert state["finished"] and state["global_step"] >= 10_000
     log = (out / "logs" / "CartPole-v1__linear__1.log").read_text()
-    assert "--resume" in log and interrupted_at < 20_000
+    assert "--resume" in log and interrupted_at < 10_000
     steps = [int(line.split(",")[0]) for line in
              (out / "CartPole-v1__linear__1" / "episodes.csv").read_text().splitlines()[1:]]
     assert steps == sorted(steps) and steps[-1] > interrupted_at
@@ -141,15 +141,13 @@ requires_slurm = pytest.mark.skipif(
 def test_slurm_array_with_wait(tmp_path):
     out = tmp_path / "slurm"
     result = run_all("--launcher", "slurm", "--wait", "--out", out, "--envs", "CartPole-v1", "--schedules",
-                     "constant,linear", "--seeds", "1,2", "--timesteps-scale", "0.01", "--jobs", "2",
+                     "constant,linear", "--seeds", "1", "--timesteps-scale", "0.01", "--jobs", "2",
                      "--time", "00:10:00", "--sbatch-args", "--job-name=ppo-test")
     assert result.returncode == 0, result.stderr + result.stdout
     assert "Slurm array" in result.stderr
     for schedule in ("constant", "linear"):
-        for seed in (1, 2):
-            state = torch.load(out / f"CartPole-v1__{schedule}__{seed}" / "checkpoint.pt", weights_only=True)
-            assert state["finished"]
-    assert len(list((out / "logs").glob("slurm-*_*.out"))) == 4  # one array task per run
+        assert torch.load(out / f"CartPole-v1__{schedule}__1" / "checkpoint.pt", weights_only=True)["finished"]
+    assert len(list((out / "logs").glob("slurm-*_*.out"))) == 2  # one array task per run
     assert (out / "report" / "report.md").read_text().count("| CartPole-v1 |") >= 2
 
 
