@@ -118,13 +118,14 @@ def sde_sample_freq(text):
 
 
 def study_table() -> str:
-    keys = ("total_timesteps", "num_envs", "num_steps", "minibatch_size", "update_epochs", "gamma", "gae_lambda",
-            "learning_rate", "lr_schedule", "clip_init")
-    rows = [f"  {'task':<25}" + " ".join(f"{key.split('_')[0][:8]:>8}" for key in keys)]
+    columns = {"total_timesteps": "T", "num_envs": "envs", "num_steps": "steps", "minibatch_size": "batch",
+               "update_epochs": "epochs", "gamma": "gamma", "gae_lambda": "lambda", "learning_rate": "lr",
+               "lr_schedule": "lr decay", "clip_init": "clip0"}
+    rows = [f"  {'task':<25}" + "".join(f"{header:>9}" for header in columns.values())]
     for env_id in env_lib.STUDY_SETTINGS:
         settings = env_lib.task_settings(env_id)
-        rows.append(f"  {env_id:<25}" + " ".join(f"{settings[key]:>8g}" if not isinstance(settings[key], str)
-                                                 else f"{settings[key]:>8}" for key in keys))
+        rows.append(f"  {env_id:<25}" + "".join(f"{settings[key]:>9g}" if not isinstance(settings[key], str)
+                                                else f"{settings[key]:>9}" for key in columns))
     return "\n".join(rows)
 
 
@@ -134,8 +135,8 @@ def build_parser() -> Parser:
         prog="ppo_clip.py",
         description="PPO-Clip with a time-dependent clipping range. Flags marked 'the study's value' default to the "
         "task's settings in the study (SPEC §5, envs.py), listed below.",
-        epilog="The study's settings (columns: total timesteps, envs, steps per env per rollout, minibatch, epochs, "
-        "gamma, GAE lambda, learning rate and its schedule, initial clip range):\n" + study_table()
+        epilog="The study's settings (T: total timesteps; steps: per env per rollout; batch: minibatch size; lr decay: "
+        "--lr-schedule; clip0: --clip-init):\n" + study_table()
         + "\nNormalisation: Acrobot, BipedalWalker and the PyBullet tasks. PyBullet: time feature, 256,256 ReLU nets, "
         "gSDE (sample freq 4), log-std init -2, no orthogonal init. CarRacing: pixels through the Nature-CNN, gSDE "
         "(sample freq 4), log-std init -2, no orthogonal init. Entropy coefficient: LunarLander 0.01, "
