@@ -221,9 +221,7 @@ def resolve_config(args: argparse.Namespace) -> dict:
         raise UsageError(str(error)) from None
     config = {**RUN_DEFAULTS, **env_lib.task_settings(env_id), **given, "env_id": env_id}
     try:
-        schedule = make_clip_schedule(config["clip_schedule"], config["clip_init"], config["clip_end"],
-                                      config["clip_alpha"], config["clip_window"], config["clip_lower"],
-                                      config["clip_upper"])
+        schedule = clip_schedule(config)
     except ValueError as error:
         raise UsageError(str(error)) from None
     config["clip_end"] = getattr(schedule, "clip_end", config["clip_end"])
@@ -248,6 +246,12 @@ def resolve_config(args: argparse.Namespace) -> dict:
         raise UsageError(f"--use-sde needs continuous (Box) actions; --env-id {env_id} has {probe.action_space}; "
                          "pass --no-use-sde")
     return config
+
+
+def clip_schedule(config: dict):
+    """The run's ε strategy (schedules.py); ValueError naming the flag if a parameter is invalid."""
+    return make_clip_schedule(config["clip_schedule"], config["clip_init"], config["clip_end"], config["clip_alpha"],
+                              config["clip_window"], config["clip_lower"], config["clip_upper"])
 
 
 def nearby_divisors(n: int, near: int) -> list[int]:
@@ -635,9 +639,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
     envs = env_lib.make_vec_env(config, config["num_envs"], options.vector_env, env_state)
     agent = make_agent(config, envs, device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5)
-    schedule = make_clip_schedule(config["clip_schedule"], config["clip_init"], config["clip_end"],
-                                  config["clip_alpha"], config["clip_window"], config["clip_lower"],
-                                  config["clip_upper"])
+    schedule = clip_schedule(config)
     global_step, iteration = 0, 0
     if checkpoint is None:
         obs, _ = envs.reset(seed=config["seed"])
