@@ -25,7 +25,6 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.utils import EzPickle
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv, VectorWrapper
 
 # --------------------------------------------------------------------------------------------------------------
@@ -118,11 +117,16 @@ ENV_ALIASES = {
 }
 
 
+def register(env_id: str) -> None:
+    """Make sure `env_id` is registered: the PyBullet ids are, once pybullet_envs_gymnasium is imported."""
+    if "Bullet" in env_id:
+        import pybullet_envs_gymnasium  # noqa: F401
+
+
 def resolve_env_id(env_id: str) -> str:
     """The gymnasium id for `env_id` (an article id is mapped); ValueError naming --env-id if it is unknown."""
     env_id = ENV_ALIASES.get(env_id, env_id)
-    if "Bullet" in env_id:
-        import pybullet_envs_gymnasium  # noqa: F401  (registers the *BulletEnv-v0 ids)
+    register(env_id)
     try:
         gym.spec(env_id)
     except gym.error.Error:
@@ -316,8 +320,10 @@ def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, max_
     """
 
     def thunk():
-        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C is for the trainer,
-            signal.signal(signal.SIGINT, signal.SIG_IGN)  # which stops cleanly and closes the workers itself
+        if multiprocessing.parent_process() is not None:  # an AsyncVectorEnv worker: Ctrl-C and SIGTERM are for
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer, which stops cleanly and closes the workers
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        register(env_id)  # a resumed or evaluated run has not been through resolve_env_id in this process
         env = gym.make(env_id, max_episode_steps=max_episode_steps, render_mode="rgb_array" if video_dir else None)
         if video_dir:  # off-screen frames from env.render(), encoded by moviepy; no display needed
             env = gym.wrappers.RecordVideo(env, str(video_dir), name_prefix="eval", disable_logger=True,
@@ -354,15 +360,22 @@ def base_vector_env(envs):
     return envs.env if isinstance(envs, VecNormalize) else envs
 
 
+# Environments whose whole state is plain Python and numpy, so that a pickle restores them mid-episode in another
+# process. Box2D (and MuJoCo) envs use EzPickle, which pickles only the constructor arguments; a PyBullet env
+# pickles the integer id of a physics-server connection that a new process does not have.
+PICKLABLE_ENV_MODULES = ("gymnasium.envs.classic_control.", "gymnasium.envs.toy_text.")
+
+
 def env_state(envs) -> bytes | None:
     """The sub-envs pickled mid-episode, or None when their state cannot be captured.
 
-    That needs a SyncVectorEnv (async sub-envs live in other processes) and envs that pickle their full state.
-    Box2D and PyBullet envs use EzPickle, which pickles only the constructor arguments: a resumed run of those
-    tasks starts new episodes instead of continuing the interrupted ones.
+    That needs a SyncVectorEnv (async sub-envs live in other processes) and envs from PICKLABLE_ENV_MODULES; a
+    resumed run of any other task starts new episodes instead of continuing the interrupted ones.
     """
     vector = base_vector_env(envs)
-    if not isinstance(vector, SyncVectorEnv) or any(isinstance(env.unwrapped, EzPickle) for env in vector.envs):
+    if not isinstance(vector, SyncVectorEnv) or not all(
+        type(env.unwrapped).__module__.startswith(PICKLABLE_ENV_MODULES) for env in vector.envs
+    ):
         return None
     return pickle.dumps(vector.envs)
 

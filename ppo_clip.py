@@ -649,16 +649,16 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
         optimizer.load_state_dict(checkpoint["optimizer"])
         schedule.load_state_dict(checkpoint["schedule"])
         torch.set_rng_state(checkpoint["torch_rng"])
+        if checkpoint["cuda_rng"] is not None and device.type == "cuda":
+            torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
         global_step, iteration = checkpoint["global_step"], checkpoint["iteration"]
+        if config["normalize"]:  # before any reset, so that the first observations see the saved statistics
+            envs.load_state_dict(checkpoint["normalization"])
         if env_state is not None:  # the envs continue their episodes exactly where they were
             next_obs = checkpoint["next_obs"].to(device)
         else:  # the envs could not be saved: new episodes, seeded from the run's seed and the step
-            obs, _ = envs.reset(seed=config["seed"] + global_step)
+            obs, _ = envs.reset(seed=config["seed"] + global_step)  # (this also zeroes the discounted returns)
             next_obs = obs_to_tensor(obs, device)
-        if config["normalize"]:
-            envs.load_state_dict(checkpoint["normalization"])
-            if env_state is None:
-                envs.returns[:] = 0.0
 
     writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if checkpoint else None)
     if checkpoint is None:
@@ -676,8 +676,10 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
             "agent": agent.state_dict(), "optimizer": optimizer.state_dict(), "schedule": schedule.state_dict(),
             "normalization": envs.state_dict() if config["normalize"] else None,
             "torch_rng": torch.get_rng_state(), "next_obs": next_obs.cpu(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if device.type == "cuda" else None,
             "env_state": pack_bytes(env_lib.env_state(envs)),
         }
+        writer.flush()  # every event up to the checkpoint's step is on disk before the checkpoint says so
         save_checkpoint(state, run_dir / "checkpoint.pt")
         return state
 
@@ -757,11 +759,12 @@ def open_episodes_csv(path: Path, global_step: int):
     if global_step > 0 and path.exists():
         with open(path, newline="") as file:
             kept = [row for row in list(csv.reader(file))[1:] if int(row[0]) <= global_step]
-    file = open(path, "w", newline="")
-    writer = csv.writer(file)
-    writer.writerow(["global_step", "return", "length"])
-    writer.writerows(kept)
-    return file, writer, [float(row[1]) for row in kept[-100:]]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as file:  # replaced in one step: a crash here cannot lose the history
+        csv.writer(file).writerows([["global_step", "return", "length"], *kept])
+    os.replace(tmp, path)
+    file = open(path, "a", newline="")
+    return file, csv.writer(file), [float(row[1]) for row in kept[-100:]]
 
 
 class StopRequest:

@@ -5,6 +5,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -97,11 +98,13 @@ def test_crash_then_resume_gives_the_same_weights(tmp_path):
     assert clip_range_steps(tmp_path / "crashed") == [256 * k for k in range(1, 51)]
 
 
-def test_resume_of_a_box2d_task_continues_with_new_episodes(tmp_path):
-    # Box2D envs cannot be pickled mid-episode: the resumed run starts new episodes and still completes.
-    run_dir = tmp_path / "lander"
-    args = ["--env-id", "LunarLanderContinuous-v3", "--num-envs", "2", "--num-steps", "64", "--update-epochs", "1",
-            "--total-timesteps", "25600", "--checkpoint-interval", "0", "--run-dir", run_dir]
+@pytest.mark.parametrize("env_id", ["LunarLanderContinuous-v3", "HopperBulletEnv-v0"])
+def test_resume_of_box2d_and_pybullet_tasks_continues_with_new_episodes(env_id, tmp_path):
+    # Box2D and PyBullet envs cannot be saved mid-episode: the resumed run (in a new process, which has no physics
+    # server connection of the old one) starts new episodes and completes.
+    run_dir = tmp_path / "run"
+    args = ["--env-id", env_id, "--num-envs", "2", "--num-steps", "64", "--update-epochs", "1", "--minibatch-size",
+            "64", "--total-timesteps", "12800", "--checkpoint-interval", "0", "--run-dir", run_dir]
     process = start(*args)
     wait_until(lambda: checkpoint_step(run_dir) >= 1280, process)
     process.send_signal(signal.SIGTERM)
@@ -113,7 +116,7 @@ def test_resume_of_a_box2d_task_continues_with_new_episodes(tmp_path):
     code, out, err = finish(start("--resume", "--run-dir", run_dir))
     assert code == 0, err
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert state["finished"] and state["global_step"] == 25600
+    assert state["finished"] and state["global_step"] == 12800
     steps = [int(line.split(",")[0]) for line in (run_dir / "episodes.csv").read_text().splitlines()[1:]]
     assert steps == sorted(steps) and steps
-    assert clip_range_steps(run_dir) == [128 * k for k in range(1, 201)]
+    assert clip_range_steps(run_dir) == [128 * k for k in range(1, 101)]
