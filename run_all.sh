@@ -26,7 +26,7 @@ usage: bash run_all.sh [options]
   --jobs N               runs in parallel; with slurm, the array's throttle (default: number of cores, $(nproc))
   --launcher local|slurm run here, or submit one Slurm job array (one run per task, 1 CPU each) (default: local)
   --timesteps-scale F    multiply every task's budget by F > 0 (default: 1)
-  --out DIR              where the runs go (default: runs/paper)
+  --out DIR              where the runs go (default: runs/paper; with --timesteps-scale F: runs/paper-scaleF)
   --dry-run              print one 'python ppo_clip.py ...' command per run to be made, and run nothing
   --python PATH          the Python to run with (default: \$PYTHON, or python3 from PATH)
  slurm only:
@@ -57,7 +57,7 @@ SEEDS="1,2,3,4,5"
 JOBS="$(nproc)"
 LAUNCHER="local"
 SCALE="1"
-OUT="runs/paper"
+OUT=""
 DRY_RUN=0
 WAIT=0
 PYTHON_BIN="${PYTHON:-python3}"
@@ -97,6 +97,15 @@ IFS=, read -r -a seed_list <<< "$SEEDS"
 ((${#env_list[@]})) || die "--envs is empty; allowed: ${ALL_ENVS//,/, }"
 ((${#schedule_list[@]})) || die "--schedules is empty; allowed: ${ALL_SCHEDULES//,/, }"
 ((${#seed_list[@]})) || die "--seeds is empty; give non-negative integers such as 1,2,3"
+no_repeats() { # no_repeats FLAG ITEM... : two runs of one directory at once would clobber each other
+    local seen=","
+    local flag="$1"
+    shift
+    for item in "$@"; do
+        [[ "$seen" != *",$item,"* ]] || die "$flag: '$item' is given twice"
+        seen+="$item,"
+    done
+}
 for env_id in "${env_list[@]}"; do
     contains "$env_id" "$ALL_ENVS" || die "--envs: unknown task '$env_id'; allowed: ${ALL_ENVS//,/, }"
 done
@@ -106,6 +115,9 @@ done
 for seed in "${seed_list[@]}"; do
     [[ "$seed" =~ ^[0-9]+$ ]] || die "--seeds: '$seed' is not a non-negative integer"
 done
+no_repeats --envs "${env_list[@]}"
+no_repeats --schedules "${schedule_list[@]}"
+no_repeats --seeds "${seed_list[@]}"
 [[ "$JOBS" =~ ^[1-9][0-9]*$ ]] || die "--jobs: '$JOBS' is not a positive integer"
 [[ "$LAUNCHER" == local || "$LAUNCHER" == slurm ]] || die "--launcher: '$LAUNCHER'; allowed: local, slurm"
 [[ "$SCALE" =~ ^([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?$ ]] && awk "BEGIN { exit !($SCALE > 0) }" \
@@ -118,6 +130,10 @@ if [[ "$PYTHON_BIN" == */* ]]; then PYTHON_BIN="$(absolute "$PYTHON_BIN")"; else
 if [[ "$LAUNCHER" == slurm && "$DRY_RUN" == 0 ]]; then
     command -v sbatch > /dev/null || die "--launcher slurm: sbatch is not on PATH"
 fi
+if [[ -z "$OUT" ]]; then  # a quick look at a smaller scale must not pass for the study's runs
+    OUT="runs/paper"
+    [[ "$SCALE" == 1 ]] || OUT="runs/paper-scale$SCALE"
+fi
 OUT="$(absolute "$OUT")"
 
 # ---- the grid: one command per run that is not finished yet ----------------------------------------------------
@@ -127,8 +143,10 @@ import sys, envs
 for env_id in sys.argv[2].split(","):
     print(max(1, round(envs.STUDY_SETTINGS[env_id]["total_timesteps"] * float(sys.argv[1]))))
 ' "$SCALE" "$ENVS")
+((${#budgets[@]} == ${#env_list[@]})) || die "could not read the study's budgets from envs.py with $PYTHON_BIN"
 
 run_dirs=()
+run_budgets=()
 base_commands=()
 for i in "${!env_list[@]}"; do
     for schedule in "${schedule_list[@]}"; do
@@ -140,18 +158,42 @@ for i in "${!env_list[@]}"; do
                 command+="--total-timesteps ${budgets[$i]} "
             fi
             run_dirs+=("$run_dir")
+            run_budgets+=("${budgets[$i]}")
             base_commands+=("${command% }")
         done
     done
 done
 
+# Each run's status, and the budget it was started with (- if none).
 mapfile -t statuses < <(cd "$HERE" && "$PYTHON_BIN" -c '
-import sys
+import json, sys
 from pathlib import Path
 from ppo_clip import run_status
-for run_dir in sys.argv[1:]:
-    print(run_status(Path(run_dir)))
+for run_dir in map(Path, sys.argv[1:]):
+    config = run_dir / "config.json"
+    try:
+        budget = json.loads(config.read_text()).get("total_timesteps", "-") if config.exists() else "-"
+    except ValueError:
+        budget = "-"
+    print(run_status(run_dir), budget)
 ' "${run_dirs[@]}")
+((${#statuses[@]} == ${#run_dirs[@]})) || die "could not read the run directories' status with $PYTHON_BIN"
+
+problems=()
+for i in "${!run_dirs[@]}"; do
+    read -r status budget <<< "${statuses[$i]}"
+    statuses[$i]="$status"
+    expected="${run_budgets[$i]}"
+    if [[ "$status" == started && -f "${run_dirs[$i]}/checkpoint.pt" ]]; then
+        problems+=("${run_dirs[$i]}: its checkpoint is unreadable; move the directory away to start the run over")
+    elif [[ "$status" != absent && "$budget" != - && "$budget" != "$expected" ]]; then
+        problems+=("${run_dirs[$i]}: holds a run of $budget timesteps, this grid asks for $expected; use another --out")
+    fi
+done
+if ((${#problems[@]})); then
+    printf 'run_all.sh: error: %s\n' "${problems[@]}" >&2
+    exit 2
+fi
 
 # How a run is started depends on what its directory holds when it starts (a Slurm task may start much later).
 decide='if [[ -f "$2/checkpoint.pt" ]]; then set -- "$1 --resume"; elif [[ -f "$2/config.json" ]]; then set -- "$1 --overwrite"; else set -- "$1"; fi'
@@ -177,9 +219,10 @@ if ((DRY_RUN)); then
 fi
 echo "run_all.sh: ${#pending[@]} runs to make, $skipped finished runs skipped; out: $OUT" >&2
 
-# The task list, and the script that makes run number N of it.
-grid="$OUT/.grid"
-mkdir -p "$grid" "$OUT/logs"  # the first thing written
+# The task list, and the script that makes run number N of it: one directory per invocation, so that the tasks
+# of an array still queued from an earlier invocation keep reading their own list.
+mkdir -p "$OUT/.grid" "$OUT/logs"  # the first thing written
+grid="$(mktemp -d "$OUT/.grid/$(date -u +%Y%m%dT%H%M%S).XXXX")"
 : > "$grid/commands.txt"
 : > "$grid/run_dirs.txt"
 for i in "${pending[@]}"; do
@@ -196,12 +239,10 @@ command="\$(sed -n "\${line}p" "$grid/commands.txt")"
 run_dir="\$(sed -n "\${line}p" "$grid/run_dirs.txt")"
 set -- "\$command" "\$run_dir"
 $decide
-log="$OUT/logs/\$(basename "\$run_dir").log"
-echo "\$(date -u +%FT%TZ) \$1" >> "\$log"
-eval "\$1" >> "\$log" 2>&1
-status=\$?
-echo "\$(date -u +%FT%TZ) exit \$status" >> "\$log"
-exit \$status
+exec >> "$OUT/logs/\$(basename "\$run_dir").log" 2>&1
+echo "\$(date -u +%FT%TZ) \$1"
+# Python replaces this shell, so that SIGTERM (Slurm's time limit, scancel) reaches it and it saves a checkpoint.
+eval "exec \$1"
 EOF
 
 report() {
@@ -228,9 +269,10 @@ wait_flag=()
 if ((WAIT)); then
     wait_flag=(--wait)
 fi
+# --signal: SIGTERM 5 minutes before the time limit, to the batch shell, which task.sh has made the run itself.
 array_job="$(sbatch --parsable --job-name=ppo-clip-grid --array="0-$((${#pending[@]} - 1))%$JOBS" \
-    --cpus-per-task=1 --ntasks=1 --output="$OUT/logs/slurm-%A_%a.out" "${SBATCH_OPTIONS[@]}" "${wait_flag[@]}" \
-    --wrap="bash $(printf %q "$grid/task.sh") \$SLURM_ARRAY_TASK_ID")" || {
+    --cpus-per-task=1 --ntasks=1 --signal=B:TERM@300 --output="$OUT/logs/slurm-%A_%a.out" \
+    "${SBATCH_OPTIONS[@]}" "${wait_flag[@]}" --wrap="exec bash $(printf %q "$grid/task.sh") \$SLURM_ARRAY_TASK_ID")" || {
     echo "run_all.sh: the array ended with failed tasks (or sbatch failed); see $OUT/logs/" >&2
     report || true
     exit 1

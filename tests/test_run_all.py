@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from conftest import ROOT
-from test_resume import checkpoint_step, finish, wait_until
+from test_resume import checkpoint_step, episode_rows, finish, wait_until
 
 ENVS = ["CartPole-v1", "Pendulum-v1", "Acrobot-v1", "LunarLanderContinuous-v3", "BipedalWalker-v3", "CarRacing-v3",
         "HopperBulletEnv-v0", "Walker2DBulletEnv-v0", "HalfCheetahBulletEnv-v0"]
@@ -90,13 +90,15 @@ def test_finished_runs_are_skipped_and_interrupted_ones_resumed(tmp_path):
     assert (out / "report" / "metric_II.md").exists()
     finished = (out / "CartPole-v1__constant__1" / "checkpoint.pt").read_bytes()
 
-    # Interrupt the linear run half way (as a lost node or Ctrl-C would), and leave a third run that stopped before
-    # its first checkpoint.
+    # Interrupt the linear run half way, as Slurm's time limit would: SIGTERM to the task script that runs it, which
+    # must reach the run so that it saves a checkpoint. Leave a third run that stopped before its first checkpoint.
     shutil.rmtree(out / "CartPole-v1__linear__1")
-    [command] = [c for c in dry_run(out, *grid[2:]) if "linear" in c]
-    process = subprocess.Popen(command.split() + ["--checkpoint-interval", "0"], stdout=subprocess.PIPE,
+    [task_script] = (out / ".grid").glob("*/task.sh")
+    run_dirs = (task_script.parent / "run_dirs.txt").read_text().splitlines()
+    task_line = run_dirs.index(str(out / "CartPole-v1__linear__1"))
+    process = subprocess.Popen(["bash", str(task_script), str(task_line)], stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True)
-    wait_until(lambda: checkpoint_step(out / "CartPole-v1__linear__1") >= 1024, process)
+    wait_until(lambda: episode_rows(out / "CartPole-v1__linear__1") >= 20, process)
     process.send_signal(signal.SIGTERM)
     assert finish(process)[0] == 130
     interrupted_at = checkpoint_step(out / "CartPole-v1__linear__1")
@@ -164,3 +166,21 @@ def test_slurm_report_job_runs_after_the_array(tmp_path):
         time.sleep(1)
     for seed in (1, 2):
         assert torch.load(out / f"CartPole-v1__zshape__{seed}" / "checkpoint.pt", weights_only=True)["finished"]
+
+
+def test_scaled_runs_do_not_pass_for_the_study(tmp_path):
+    commands = subprocess.run(["bash", str(ROOT / "run_all.sh"), "--python", sys.executable, "--dry-run",
+                               "--timesteps-scale", "0.5", "--envs", "CartPole-v1", "--seeds", "1"],
+                              cwd=tmp_path, capture_output=True, text=True).stdout.splitlines()
+    assert all(flag(c, "--run-dir").startswith(str(tmp_path / "runs" / "paper-scale0.5")) for c in commands)
+    out = tmp_path / "grid"
+    run_dir = out / "CartPole-v1__constant__1"
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text('{"total_timesteps": 1000}')
+    result = run_all("--dry-run", "--out", out, "--envs", "CartPole-v1", "--schedules", "constant", "--seeds", "1")
+    assert result.returncode == 2 and "1000 timesteps" in result.stderr and "100000" in result.stderr
+
+
+def test_repeated_items_are_refused(tmp_path):
+    result = run_all("--dry-run", "--out", tmp_path, "--seeds", "1,2,1")
+    assert result.returncode == 2 and "'1' is given twice" in result.stderr
