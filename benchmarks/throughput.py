@@ -1,0 +1,201 @@
+"""Throughput of ppo_clip.py against Stable-Baselines3's PPO at the study's settings, side by side.
+
+    pip install -r benchmarks/requirements.txt
+    python benchmarks/throughput.py --task CartPole-v1
+    python benchmarks/throughput.py --task HopperBulletEnv-v0 --iterations 2 --repeats 3
+
+For one task, both implementations train with the same settings (envs, n_steps, minibatch, epochs, network,
+normalisation, time feature, gSDE) for the same number of iterations, so they do the same work: the same env steps
+and the same gradient steps on the same number of samples. Each measurement runs in a fresh process with one torch
+thread; the two implementations alternate (and swap who goes first every repeat) so that a machine that is busier
+at one moment penalises both. Env steps per second count construction, rollout and update; imports are left out.
+
+Printed: each implementation's env-steps/s (median and range over repeats), the ratio ours/SB3 (median and range
+of the per-repeat ratios), the ceiling (the same vector env stepped with random actions, no learning), and the peak
+RSS of each process with its RSS at the end of the first and second half of the run (memory that keeps growing
+shows up as a second half well above the first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def config_for(task: str, iterations: int) -> dict:
+    import ppo_clip
+
+    options = ppo_clip.build_parser().parse_args(["--env-id", task])
+    config = ppo_clip.resolve_config(options)
+    config["total_timesteps"] = iterations * config["num_envs"] * config["num_steps"]
+    return config
+
+
+class RssSampler(threading.Thread):
+    """Resident set size of this process, sampled every 0.2 s."""
+
+    def __init__(self):
+        super().__init__(daemon=True)
+        self.samples = []
+        self.running = True
+
+    def run(self):
+        page = resource.getpagesize()
+        while self.running:
+            with open("/proc/self/statm") as file:
+                self.samples.append((time.perf_counter(), int(file.read().split()[1]) * page / 2**20))
+            time.sleep(0.2)
+
+    def summary(self, start: float, end: float) -> dict:
+        self.running = False
+        middle = (start + end) / 2
+        first = [rss for t, rss in self.samples if t <= middle] or [0.0]
+        second = [rss for t, rss in self.samples if t > middle] or first
+        return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "rss_first_half_end_mb": first[-1], "rss_second_half_end_mb": second[-1]}
+
+
+def measure_ours(config: dict) -> None:
+    import ppo_clip
+
+    options = ppo_clip.build_parser().parse_args(["--no-progress", "--checkpoint-interval", "1e9"])
+    with tempfile.TemporaryDirectory() as run_dir:
+        ppo_clip.train(config, Path(run_dir), options)
+
+
+def measure_sb3(config: dict) -> None:
+    import gymnasium as gym
+    import torch.nn as nn
+    from sb3_contrib.common.wrappers import TimeFeatureWrapper
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    import envs as env_lib
+
+    def make():
+        env_lib.register(config["env_id"])
+        env = Monitor(gym.make(config["env_id"]))
+        if config["time_feature"]:
+            env = TimeFeatureWrapper(env)
+        if config["pixels"]:
+            env = env_lib.pixel_pipeline(env)
+        return env
+
+    venv = DummyVecEnv([make] * config["num_envs"])
+    if config["normalize"]:
+        venv = VecNormalize(venv, gamma=config["gamma"])
+    learning_rate = config["learning_rate"]
+    if config["lr_schedule"] == "linear":
+        learning_rate = lambda progress_remaining, lr=config["learning_rate"]: lr * progress_remaining  # noqa: E731
+    policy_kwargs = {
+        "net_arch": {"pi": list(config["net_arch"]), "vf": list(config["net_arch"])},
+        "activation_fn": {"tanh": nn.Tanh, "relu": nn.ReLU}[config["activation"]],
+        "ortho_init": config["ortho_init"],
+    }
+    if config["use_sde"] or not config["pixels"]:
+        policy_kwargs["log_std_init"] = config["log_std_init"]
+    model = PPO("CnnPolicy" if config["pixels"] else "MlpPolicy", venv, learning_rate=learning_rate,
+                n_steps=config["num_steps"], batch_size=config["minibatch_size"], n_epochs=config["update_epochs"],
+                gamma=config["gamma"], gae_lambda=config["gae_lambda"], clip_range=config["clip_init"],
+                ent_coef=config["ent_coef"], vf_coef=config["vf_coef"], max_grad_norm=config["max_grad_norm"],
+                use_sde=config["use_sde"], sde_sample_freq=config["sde_sample_freq"], policy_kwargs=policy_kwargs,
+                seed=config["seed"], device="cpu", verbose=0)
+    model.learn(total_timesteps=config["total_timesteps"])
+
+
+def measure_ceiling(config: dict) -> None:
+    import envs as env_lib
+
+    envs = env_lib.make_vec_env(config, config["num_envs"])
+    envs.action_space.seed(0)
+    envs.reset(seed=0)
+    for _ in range(config["total_timesteps"] // config["num_envs"]):
+        envs.step(envs.action_space.sample())
+    envs.close()
+
+
+def worker(kind: str, task: str, iterations: int) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    config = config_for(task, iterations)
+    measure = {"ours": measure_ours, "sb3": measure_sb3, "ceiling": measure_ceiling}[kind]
+    sampler = RssSampler()
+    sampler.start()
+    start = time.perf_counter()
+    measure(config)
+    end = time.perf_counter()
+    result = {"kind": kind, "steps": config["total_timesteps"], "seconds": end - start,
+              "sps": config["total_timesteps"] / (end - start), **sampler.summary(start, end)}
+    print("RESULT " + json.dumps(result))
+
+
+def run_worker(kind: str, task: str, iterations: int) -> dict:
+    process = subprocess.run([sys.executable, __file__, "--worker", kind, "--task", task, "--iterations",
+                              str(iterations)], capture_output=True, text=True, cwd=ROOT)
+    lines = [line for line in process.stdout.splitlines() if line.startswith("RESULT ")]
+    if process.returncode != 0 or not lines:
+        raise SystemExit(f"{kind} worker failed:\n{process.stderr[-3000:]}")
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def spread(values: list[float]) -> str:
+    return f"{statistics.median(values):,.0f} ({min(values):,.0f}–{max(values):,.0f})"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="CartPole-v1", help="a task of the study (default: CartPole-v1)")
+    parser.add_argument("--iterations", type=int, default=None,
+                        help="PPO iterations per measurement (default: enough for ~20k steps, at least 2)")
+    parser.add_argument("--repeats", type=int, default=3, help="measurements of each implementation (default: 3)")
+    parser.add_argument("--json", type=Path, help="also write the measurements here")
+    parser.add_argument("--worker", choices=("ours", "sb3", "ceiling"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.iterations is None:
+        batch = config_for(args.task, 1)["total_timesteps"]
+        args.iterations = max(2, round(20_000 / batch))
+    if args.worker:
+        worker(args.worker, args.task, args.iterations)
+        return 0
+
+    results = {"ours": [], "sb3": [], "ceiling": []}
+    for repeat in range(args.repeats):
+        order = ("ours", "sb3") if repeat % 2 == 0 else ("sb3", "ours")
+        for kind in order:
+            results[kind].append(run_worker(kind, args.task, args.iterations))
+            print(f"  repeat {repeat + 1} {kind:>4}: {results[kind][-1]['sps']:,.0f} steps/s", file=sys.stderr)
+    results["ceiling"].append(run_worker("ceiling", args.task, args.iterations))
+
+    ratios = [o["sps"] / s["sps"] for o, s in zip(results["ours"], results["sb3"], strict=True)]
+    steps = results["ours"][0]["steps"]
+    print(f"{args.task}: {args.iterations} iterations = {steps:,} env steps per measurement, {args.repeats} repeats, "
+          f"1 torch thread, {platform.processor() or platform.machine()}, Python {platform.python_version()}")
+    print(f"  ours      {spread([r['sps'] for r in results['ours']])} steps/s")
+    print(f"  SB3       {spread([r['sps'] for r in results['sb3']])} steps/s")
+    print(f"  ratio     {statistics.median(ratios):.2f}× ({min(ratios):.2f}–{max(ratios):.2f})")
+    print(f"  ceiling   {results['ceiling'][0]['sps']:,.0f} steps/s (env only, random actions)")
+    for kind in ("ours", "sb3"):
+        last = results[kind][-1]
+        print(f"  memory {kind:>4}: peak RSS {last['peak_rss_mb']:.0f} MiB; RSS at the end of the first half "
+              f"{last['rss_first_half_end_mb']:.0f} MiB, of the second {last['rss_second_half_end_mb']:.0f} MiB")
+    if args.json:
+        args.json.write_text(json.dumps({"task": args.task, "iterations": args.iterations, **results}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
