@@ -318,6 +318,59 @@ class NatureCNN(nn.Module):
         return self.linear(self.cnn(obs.float() / 255.0))
 
 
+LOG_SQRT_2PI = 0.5 * np.log(2 * np.pi)
+
+
+class Categorical:
+    """π(·|s) = softmax(logits): what torch.distributions.Categorical computes, from one log-softmax and without its
+    per-call bookkeeping (tests/test_distributions.py checks values and gradients against it)."""
+
+    def __init__(self, logits: torch.Tensor):
+        self.log_probs = torch.log_softmax(logits, dim=-1)
+
+    def sample(self) -> torch.Tensor:
+        return torch.multinomial(self.log_probs.exp(), 1, True).squeeze(-1)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        return self.log_probs.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return -(self.log_probs.exp() * self.log_probs).sum(-1)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return self.log_probs.argmax(-1)
+
+
+class DiagGaussian:
+    """N(μ, diag(σ²)) over the action dimensions, log-prob and entropy summed over them:
+
+        log π(a|s) = Σ_j −(a_j − μ_j)² / (2σ_j²) − log σ_j − log √(2π)        H = Σ_j ½ + log √(2π) + log σ_j
+
+    written out from log σ, which the heads have anyway (as torch.distributions.Independent(Normal(μ, σ), 1)
+    computes it; tests/test_distributions.py compares the two).
+    """
+
+    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor):
+        self.mean = mean
+        self.log_std = log_std.expand_as(mean)
+        self.stddev = self.log_std.exp()
+
+    def sample(self) -> torch.Tensor:
+        with torch.no_grad():
+            return torch.normal(self.mean, self.stddev)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        return (-((actions - self.mean) ** 2) / (2 * self.stddev**2) - self.log_std - LOG_SQRT_2PI).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return (0.5 + LOG_SQRT_2PI + self.log_std).sum(-1)
+
+    @property
+    def mode(self) -> torch.Tensor:
+        return self.mean
+
+
 class CategoricalHead(nn.Module):
     """Discrete actions: π(·|s) = Categorical(softmax(W·z + b))."""
 
@@ -326,7 +379,7 @@ class CategoricalHead(nn.Module):
         self.logits = layer_init(nn.Linear(latent_dim, num_actions), 0.01, ortho_init)
 
     def forward(self, latent):
-        return torch.distributions.Categorical(logits=self.logits(latent), validate_args=False)
+        return Categorical(self.logits(latent))
 
 
 class DiagGaussianHead(nn.Module):
@@ -338,16 +391,14 @@ class DiagGaussianHead(nn.Module):
         self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
 
     def forward(self, latent):
-        mean = self.mean(latent)
-        normal = torch.distributions.Normal(mean, self.log_std.exp().expand_as(mean), validate_args=False)
-        return torch.distributions.Independent(normal, 1, validate_args=False)  # log-prob and entropy sum over dims
+        return DiagGaussian(self.mean(latent), self.log_std)
 
 
-class StateDependentNormal(torch.distributions.Independent):
+class StateDependentNormal(DiagGaussian):
     """N(μ, diag(σ_eff²)) whose samples are μ + z·W_i, with the noise matrix W_i of the env that produced z."""
 
-    def __init__(self, mean, std, latent, exploration_matrices):
-        super().__init__(torch.distributions.Normal(mean, std, validate_args=False), 1, validate_args=False)
+    def __init__(self, mean, log_std, latent, exploration_matrices):
+        super().__init__(mean, log_std)
         self.latent, self.exploration_matrices = latent, exploration_matrices
 
     def sample(self):
@@ -385,7 +436,7 @@ class GSDEHead(nn.Module):
     def forward(self, latent):
         features = latent.detach()  # the noise does not train the features (SB3's learn_features=False)
         variance = (features**2) @ (self.log_std.exp() ** 2)
-        return StateDependentNormal(self.mean(latent), torch.sqrt(variance + 1e-6), features,
+        return StateDependentNormal(self.mean(latent), 0.5 * torch.log(variance + 1e-6), features,
                                     self.exploration_matrices)
 
 
@@ -415,7 +466,7 @@ class ActorCritic(nn.Module):
         else:
             self.action_head = DiagGaussianHead(latent_dim, action_space.shape[0], ortho_init, log_std_init)
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.distributions.Distribution, torch.Tensor]:
+    def forward(self, obs: torch.Tensor) -> tuple[Categorical | DiagGaussian, torch.Tensor]:
         """π(·|s) and V(s), computing the (possibly shared) features once."""
         features = self.features(obs)
         return self.action_head(self.policy_net(features)), self.value_head(self.value_net(features)).squeeze(-1)
@@ -604,13 +655,13 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
                 totals["entropy"] += entropy.item()
                 totals["approx_kl"] += ((ratio - 1.0) - log_ratio).mean().item()  # KL(old‖new) estimator k3
                 totals["clipfrac"] += (deviation > clip_range).float().mean().item()
-                if isinstance(dist, torch.distributions.Independent):
-                    totals["action_std"] += dist.base_dist.scale.mean().item()
+                if isinstance(dist, DiagGaussian):
+                    totals["action_std"] += dist.stddev.mean().item()
     num_minibatches = config["update_epochs"] * (batch_size // minibatch_size)
     stats = {f"losses/{key}": totals[key] / num_minibatches
              for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")}
     stats["losses/ratio_deviation"] = ratio_deviation / batch_size
-    if isinstance(dist, torch.distributions.Independent):
+    if isinstance(dist, DiagGaussian):
         stats["policy/action_std"] = totals["action_std"] / num_minibatches
     return stats
 
@@ -638,7 +689,8 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
     env_state = checkpoint_env_state(checkpoint)
     envs = env_lib.make_vec_env(config, config["num_envs"], options.vector_env, env_state)
     agent = make_agent(config, envs, device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5)
+    # fused: one kernel for the whole parameter update instead of a loop over tensors (the same arithmetic)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5, fused=True)
     schedule = clip_schedule(config)
     global_step, iteration = 0, 0
     if checkpoint is None:

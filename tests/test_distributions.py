@@ -1,0 +1,79 @@
+"""The hand-written distributions and the fused optimizer compute what the plain torch versions compute."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ppo_clip import ActorCritic, Categorical, DiagGaussian, clipped_surrogate
+
+
+def test_categorical_matches_torch():
+    torch.manual_seed(0)
+    logits = (3 * torch.randn(64, 5)).requires_grad_()
+    actions = torch.randint(0, 5, (64,))
+    ours, reference = Categorical(logits), torch.distributions.Categorical(logits=logits)
+    assert torch.allclose(ours.log_prob(actions), reference.log_prob(actions), atol=1e-6)
+    assert torch.allclose(ours.entropy(), reference.entropy(), atol=1e-6)
+    assert torch.equal(ours.mode, reference.mode)
+    (grad_ours,) = torch.autograd.grad((ours.log_prob(actions) + 0.1 * ours.entropy()).sum(), logits)
+    (grad_reference,) = torch.autograd.grad((reference.log_prob(actions) + 0.1 * reference.entropy()).sum(), logits)
+    assert torch.allclose(grad_ours, grad_reference, atol=1e-6)
+
+
+def test_categorical_samples_match_torch():
+    logits = torch.randn(4096, 3)
+    torch.manual_seed(1)
+    ours = Categorical(logits).sample()
+    torch.manual_seed(1)
+    reference = torch.distributions.Categorical(logits=logits).sample()
+    assert (ours == reference).float().mean() > 0.999  # the same draws (softmax vs exp(log-softmax) may round apart)
+
+
+@pytest.mark.parametrize("per_sample_std", [False, True])
+def test_diag_gaussian_matches_torch(per_sample_std):
+    torch.manual_seed(2)
+    mean = torch.randn(64, 3, requires_grad=True)
+    log_std = (0.5 * torch.randn(64, 3) if per_sample_std else 0.5 * torch.randn(3)).requires_grad_()
+    actions = torch.randn(64, 3) * 2
+    ours = DiagGaussian(mean, log_std)
+    reference = torch.distributions.Independent(torch.distributions.Normal(mean, log_std.exp().expand_as(mean)), 1)
+    assert torch.allclose(ours.log_prob(actions), reference.log_prob(actions), atol=1e-5)
+    assert torch.allclose(ours.entropy(), reference.entropy(), atol=1e-5)
+    assert ours.entropy().shape == (64,)
+    loss_ours = (ours.log_prob(actions) - 0.3 * ours.entropy()).sum()
+    loss_reference = (reference.log_prob(actions) - 0.3 * reference.entropy()).sum()
+    for ours_grad, reference_grad in zip(torch.autograd.grad(loss_ours, (mean, log_std)),
+                                         torch.autograd.grad(loss_reference, (mean, log_std)), strict=True):
+        assert torch.allclose(ours_grad, reference_grad, atol=1e-4)
+    torch.manual_seed(3)
+    sample = ours.sample()
+    torch.manual_seed(3)
+    assert torch.equal(sample, reference.sample())
+
+
+def ppo_loss(agent, obs, actions, old_logprobs, advantages, returns):
+    dist, values = agent(obs)
+    ratio = (dist.log_prob(actions) - old_logprobs).exp()
+    return (-clipped_surrogate(ratio, advantages, 0.2).mean() + 0.5 * ((values - returns) ** 2).mean()
+            - 0.01 * dist.entropy().mean())
+
+
+def test_fused_adam_matches_plain_adam():
+    obs_space = gym.spaces.Box(-1, 1, (6,), np.float32)
+    act_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    torch.manual_seed(4)
+    batch = (torch.randn(128, 6), torch.randn(128, 2), torch.randn(128), torch.randn(128), torch.randn(128))
+    agents = []
+    for fused in (False, True):
+        torch.manual_seed(5)
+        agent = ActorCritic(obs_space, act_space, [32, 32], "tanh", True, -0.5)
+        optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5, fused=fused)
+        for _ in range(20):
+            optimizer.zero_grad()
+            ppo_loss(agent, *batch).backward()
+            torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
+            optimizer.step()
+        agents.append(agent)
+    for plain, fused in zip(agents[0].parameters(), agents[1].parameters(), strict=True):
+        assert torch.allclose(plain, fused, atol=1e-5)
