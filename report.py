@@ -160,12 +160,10 @@ def write_table(out: Path, name: str, header: list[str], rows: list[list[str]], 
 
 
 def tables(runs: list[Run], envs: list[str], schedules: list[str], out: Path) -> list[str]:
-    most_seeds = max(len(v) for v in per_cell(runs, "metric_one").values())
+    all_cells = {"I": per_cell(runs, "metric_one"), "II": per_cell(runs, "metric_two")}
+    most_seeds = max(len(values) for values in all_cells["I"].values())
     sections = []
-    all_cells = {}
-    for metric, label in (("metric_one", "I"), ("metric_two", "II")):
-        cells = per_cell(runs, metric)
-        all_cells[label] = cells
+    for label, cells in all_cells.items():
         rows = []
         for env_id in envs:
             row = [env_id]
@@ -182,8 +180,8 @@ def tables(runs: list[Run], envs: list[str], schedules: list[str], out: Path) ->
         sections.append(write_table(out, f"metric_{label}", ["task", *schedules], rows,
                                     f"Metric {label}: mean return of {what} (mean ± std over seeds)"))
 
-    rows = [[schedule, str(best_counts(all_cells["I"], envs, schedules)[schedule]),
-             str(best_counts(all_cells["II"], envs, schedules)[schedule])] for schedule in schedules]
+    counts = {label: best_counts(cells, envs, schedules) for label, cells in all_cells.items()}
+    rows = [[schedule, str(counts["I"][schedule]), str(counts["II"][schedule])] for schedule in schedules]
     sections.append(write_table(out, "best_counts", ["strategy", "Metric I", "Metric II"], rows,
                                 "Tasks in which each strategy had the best mean"))
 
