@@ -1,11 +1,14 @@
-"""The hand-written distributions and the fused optimizer compute what the plain torch versions compute."""
+"""The hand-written distributions, the fused optimizer and the channels-last CNN compute what the plain torch
+versions compute."""
+
+import copy
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch
 
-from ppo_clip import ActorCritic, Categorical, DiagGaussian, clipped_surrogate
+from ppo_clip import ActorCritic, Categorical, DiagGaussian, NatureCNN, clipped_surrogate
 
 
 def test_categorical_matches_torch():
@@ -77,3 +80,24 @@ def test_fused_adam_matches_plain_adam():
         agents.append(agent)
     for plain, fused in zip(agents[0].parameters(), agents[1].parameters(), strict=True):
         assert torch.allclose(plain, fused, atol=1e-5)
+
+
+def test_channels_last_cnn_matches_the_plain_layout():
+    """NatureCNN runs its convolutions channels-last; the features and every gradient are those of plain NCHW."""
+    space = gym.spaces.Box(0, 255, (4, 64, 64), np.uint8)
+    torch.manual_seed(6)
+    cnn = NatureCNN(space, ortho_init=True)
+    plain = copy.deepcopy(cnn)
+    plain.cnn.to(memory_format=torch.contiguous_format)
+    assert cnn.cnn[0].weight.is_contiguous(memory_format=torch.channels_last)
+    assert plain.cnn[0].weight.is_contiguous()
+    frames = torch.randint(0, 256, (16, 4, 64, 64), dtype=torch.uint8)
+    weights = torch.randn(16, 512)
+    features = cnn(frames)
+    plain_features = plain.linear(plain.cnn(frames.float() / 255.0))
+    assert torch.allclose(features, plain_features, atol=1e-5)
+    (features * weights).sum().backward()
+    (plain_features * weights).sum().backward()
+    for parameter, plain_parameter in zip(cnn.parameters(), plain.parameters(), strict=True):
+        scale = plain_parameter.grad.abs().max()  # sums of thousands of terms, added in another order: ~1e-6 of it
+        assert scale > 0 and (parameter.grad - plain_parameter.grad).abs().max() <= 1e-5 * scale
