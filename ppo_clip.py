@@ -582,12 +582,16 @@ def compute_gae(rewards, values, next_values, dones, gamma: float, gae_lambda: f
         Â_t = δ_t + γλ·(1 − done_t)·Â_{t+1}               an episode end stops the sum
         returns_t = Â_t + V(s_t)                          the value targets (TD(λ) returns)
     """
-    advantages = torch.zeros_like(rewards)
-    next_advantage = torch.zeros_like(rewards[0])
-    for t in reversed(range(rewards.shape[0])):
-        delta = rewards[t] + gamma * next_values[t] - values[t]
-        next_advantage = delta + gamma * gae_lambda * (1.0 - dones[t]) * next_advantage
+    # The recursion runs backwards one step at a time over num_envs numbers: on numpy arrays, where such a small
+    # operation costs about a microsecond, not several as a torch op does (the same float32 arithmetic).
+    r, v, next_v, d = (tensor.cpu().numpy() for tensor in (rewards, values, next_values, dones))
+    advantages = np.zeros_like(r)
+    next_advantage = np.zeros_like(r[0])
+    for t in reversed(range(r.shape[0])):
+        delta = r[t] + gamma * next_v[t] - v[t]
+        next_advantage = delta + gamma * gae_lambda * (1.0 - d[t]) * next_advantage
         advantages[t] = next_advantage
+    advantages = torch.from_numpy(advantages).to(rewards.device)
     return advantages, advantages + values
 
 
@@ -621,27 +625,32 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
     |r − 1| (before clipping) over the last epoch, the size of the policy change that the movavg strategy feeds on;
     and for continuous actions policy/action_std, the mean std of the exploration noise (gSDE's σ_eff).
     """
-    obs = buffer.obs.flatten(0, 1)
-    actions = buffer.actions.flatten(0, 1)
-    old_logprobs = buffer.logprobs.flatten(0, 1)
-    advantages, returns = advantages.flatten(), returns.flatten()
-    batch_size, minibatch_size = len(obs), config["minibatch_size"]
-
-    totals = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0, "approx_kl": 0.0, "clipfrac": 0.0,
-              "action_std": 0.0}
-    for _ in range(config["update_epochs"]):
-        ratio_deviation = 0.0
-        for indices in torch.randperm(batch_size, device=obs.device).split(minibatch_size):
-            dist, values = agent(obs[indices])
-            log_ratio = dist.log_prob(actions[indices]) - old_logprobs[indices]
+    samples = (buffer.obs.flatten(0, 1), buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1),
+               advantages.flatten(), returns.flatten())
+    batch_size, minibatch_size, epochs = len(samples[0]), config["minibatch_size"], config["update_epochs"]
+    num_minibatches = batch_size // minibatch_size
+    # The statistics stay in tensors until the end: reading each one out with .item() at every minibatch costs
+    # more than some of the arithmetic of a step.
+    ratios = torch.empty(epochs, batch_size, device=samples[0].device)  # r of every sample, as it was trained on
+    log_ratios = torch.empty_like(ratios)
+    losses = torch.empty(epochs * num_minibatches, 4, device=samples[0].device)  # policy, value, entropy, std
+    for epoch in range(epochs):
+        # One shuffled copy of the batch per epoch; its minibatches are then slices of it, not gathers.
+        permutation = torch.randperm(batch_size, device=samples[0].device)
+        shuffled = [tensor[permutation] for tensor in samples]
+        for minibatch in range(num_minibatches):
+            start = minibatch * minibatch_size
+            obs, actions, old_logprobs, minibatch_advantages, minibatch_returns = (
+                tensor[start:start + minibatch_size] for tensor in shuffled)
+            dist, values = agent(obs)
+            log_ratio = dist.log_prob(actions) - old_logprobs
             ratio = log_ratio.exp()
-            minibatch_advantages = advantages[indices]
-            if len(indices) > 1:  # normalised per minibatch, as Stable-Baselines3 does
+            if minibatch_size > 1:  # normalised per minibatch, as Stable-Baselines3 does
                 minibatch_advantages = (minibatch_advantages - minibatch_advantages.mean()) / (
                     minibatch_advantages.std() + 1e-8)
 
             policy_loss = -clipped_surrogate(ratio, minibatch_advantages, clip_range).mean()
-            value_loss = F.mse_loss(values, returns[indices])
+            value_loss = F.mse_loss(values, minibatch_returns)
             entropy = dist.entropy().mean()
             loss = policy_loss + config["vf_coef"] * value_loss - config["ent_coef"] * entropy
 
@@ -651,21 +660,22 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
             optimizer.step()
 
             with torch.no_grad():
-                deviation = (ratio - 1.0).abs()
-                ratio_deviation += deviation.sum().item()
-                totals["policy_loss"] += policy_loss.item()
-                totals["value_loss"] += value_loss.item()
-                totals["entropy"] += entropy.item()
-                totals["approx_kl"] += ((ratio - 1.0) - log_ratio).mean().item()  # KL(old‖new) estimator k3
-                totals["clipfrac"] += (deviation > clip_range).float().mean().item()
-                if isinstance(dist, DiagGaussian):
-                    totals["action_std"] += dist.stddev.mean().item()
-    num_minibatches = config["update_epochs"] * (batch_size // minibatch_size)
-    stats = {f"losses/{key}": totals[key] / num_minibatches
-             for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac")}
-    stats["losses/ratio_deviation"] = ratio_deviation / batch_size
+                ratios[epoch, start:start + minibatch_size] = ratio
+                log_ratios[epoch, start:start + minibatch_size] = log_ratio
+                action_std = dist.stddev.mean() if isinstance(dist, DiagGaussian) else entropy.new_zeros(())
+                row = epoch * num_minibatches + minibatch
+                losses[row] = torch.stack([policy_loss, value_loss, entropy, action_std])
+
+    # Every minibatch has M samples, so means over all samples are the means of the per-minibatch means.
+    policy_loss, value_loss, entropy, action_std = losses.mean(0).tolist()
+    stats = {
+        "losses/policy_loss": policy_loss, "losses/value_loss": value_loss, "losses/entropy": entropy,
+        "losses/approx_kl": ((ratios - 1.0) - log_ratios).mean().item(),  # KL(old‖new), estimator k3
+        "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
+        "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
+    }
     if isinstance(dist, DiagGaussian):
-        stats["policy/action_std"] = totals["action_std"] / num_minibatches
+        stats["policy/action_std"] = action_std
     return stats
 
 
