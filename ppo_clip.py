@@ -207,6 +207,9 @@ def build_parser() -> Parser:
     io.add_argument("--torch-threads", type=number(int, 1), default=1, help="torch CPU threads (default: 1)")
     io.add_argument("--vector-env", choices=("sync", "async"), default="sync",
                     help="step the envs in this process or one process each (default: sync)")
+    io.add_argument("--compile", action="store_true",
+                    help="torch.compile the minibatch loss and its backward pass: about 15-25%% faster gradient "
+                         "steps for the MLP tasks on a CPU, after 20-60 s of compilation at the start (default: off)")
     io.add_argument("--progress", action=argparse.BooleanOptionalAction,
                     help="show a progress bar (default: when stderr is a terminal)")
     return parser
@@ -602,7 +605,7 @@ def bootstrap_values(buffer: RolloutBuffer) -> torch.Tensor:
     return torch.where(buffer.dones.bool(), buffer.final_values, following)
 
 
-def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_range: float) -> torch.Tensor:
+def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_range: float | torch.Tensor) -> torch.Tensor:
     """The PPO-Clip objective per sample, with this update's ε_t (SPEC §2):
 
         min( r·Â, clip(r, 1 − ε_t, 1 + ε_t)·Â )
@@ -618,8 +621,41 @@ def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_range:
 # ==============================================================================================================
 
 
-def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, config: dict) -> dict:
-    """K epochs over shuffled minibatches of size M minimising  −L(θ) + c_v·MSE(V, returns) − c_e·entropy.
+def minibatch_loss(agent, obs, actions, old_logprobs, advantages, returns, clip_range, vf_coef: float,
+                   ent_coef: float):
+    """The loss of one minibatch,  −L(θ) + c_v·MSE(V, returns) − c_e·entropy  (SPEC §4), and what is logged of it.
+
+    Returns (loss, ratio, log_ratio, [policy loss, value loss, entropy, mean action std (0 for discrete actions)]).
+    """
+    dist, values = agent(obs)
+    log_ratio = dist.log_prob(actions) - old_logprobs
+    ratio = log_ratio.exp()  # r = π_θ(a|s) / π_θold(a|s)
+    if len(advantages) > 1:  # normalised per minibatch, as Stable-Baselines3 does
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+
+    policy_loss = -clipped_surrogate(ratio, advantages, clip_range).mean()
+    value_loss = F.mse_loss(values, returns)
+    entropy = dist.entropy().mean()
+    loss = policy_loss + vf_coef * value_loss - ent_coef * entropy
+    action_std = dist.stddev.mean() if isinstance(dist, DiagGaussian) else entropy.new_zeros(())
+    return loss, ratio, log_ratio, torch.stack([policy_loss, value_loss, entropy, action_std]).detach()
+
+
+def compiled(loss_function):
+    """`loss_function` through torch.compile, for fixed minibatch shapes, with ε passed in as a 0-dim tensor: a new
+    ε each update is then a new input to the same compiled code, not a recompilation (as a Python float would be)."""
+    compiled_loss = torch.compile(loss_function, dynamic=False)
+
+    def loss_with_tensor_clip_range(*args, clip_range, **kwargs):
+        return compiled_loss(*args, clip_range=torch.tensor(clip_range, device=args[1].device), **kwargs)
+
+    return loss_with_tensor_clip_range
+
+
+def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, config: dict,
+               loss_function=minibatch_loss) -> dict:
+    """K epochs over shuffled minibatches of size M, one gradient step on `loss_function` each (minibatch_loss, or
+    its `compiled` version).
 
     Returns TensorBoard tags and values: the losses averaged over all minibatches; losses/ratio_deviation, the mean
     |r − 1| (before clipping) over the last epoch, the size of the policy change that the movavg strategy feeds on;
@@ -640,19 +676,9 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
         shuffled = [tensor[permutation] for tensor in samples]
         for minibatch in range(num_minibatches):
             start = minibatch * minibatch_size
-            obs, actions, old_logprobs, minibatch_advantages, minibatch_returns = (
-                tensor[start:start + minibatch_size] for tensor in shuffled)
-            dist, values = agent(obs)
-            log_ratio = dist.log_prob(actions) - old_logprobs
-            ratio = log_ratio.exp()
-            if minibatch_size > 1:  # normalised per minibatch, as Stable-Baselines3 does
-                minibatch_advantages = (minibatch_advantages - minibatch_advantages.mean()) / (
-                    minibatch_advantages.std() + 1e-8)
-
-            policy_loss = -clipped_surrogate(ratio, minibatch_advantages, clip_range).mean()
-            value_loss = F.mse_loss(values, minibatch_returns)
-            entropy = dist.entropy().mean()
-            loss = policy_loss + config["vf_coef"] * value_loss - config["ent_coef"] * entropy
+            loss, ratio, log_ratio, logged = loss_function(
+                agent, *(tensor[start:start + minibatch_size] for tensor in shuffled), clip_range=clip_range,
+                vf_coef=config["vf_coef"], ent_coef=config["ent_coef"])
 
             optimizer.zero_grad()
             loss.backward()
@@ -662,9 +688,7 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
             with torch.no_grad():
                 ratios[epoch, start:start + minibatch_size] = ratio
                 log_ratios[epoch, start:start + minibatch_size] = log_ratio
-                action_std = dist.stddev.mean() if isinstance(dist, DiagGaussian) else entropy.new_zeros(())
-                row = epoch * num_minibatches + minibatch
-                losses[row] = torch.stack([policy_loss, value_loss, entropy, action_std])
+                losses[epoch * num_minibatches + minibatch] = logged
 
     # Every minibatch has M samples, so means over all samples are the means of the per-minibatch means.
     policy_loss, value_loss, entropy, action_std = losses.mean(0).tolist()
@@ -674,7 +698,7 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
         "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
         "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
     }
-    if isinstance(dist, DiagGaussian):
+    if isinstance(agent.action_head, (DiagGaussianHead, GSDEHead)):
         stats["policy/action_std"] = action_std
     return stats
 
@@ -705,6 +729,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
     # fused: one kernel for the whole parameter update instead of a loop over tensors (the same arithmetic)
     optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5, fused=True)
     schedule = clip_schedule(config)
+    loss_function = compiled(minibatch_loss) if options.compile else minibatch_loss
     global_step, iteration = 0, 0
     if checkpoint is None:
         obs, _ = envs.reset(seed=config["seed"])
@@ -770,7 +795,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
 
             advantages, returns = compute_gae(buffer.rewards, buffer.values, bootstrap_values(buffer), buffer.dones,
                                               config["gamma"], config["gae_lambda"])
-            stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, config)
+            stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, config, loss_function)
             schedule.observe(stats["losses/ratio_deviation"])
 
             for step, ret, length in episodes:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_clip import ActorCritic, Categorical, DiagGaussian, NatureCNN, clipped_surrogate
+from ppo_clip import ActorCritic, Categorical, DiagGaussian, NatureCNN, clipped_surrogate, compiled, minibatch_loss
 
 
 def test_categorical_matches_torch():
@@ -101,3 +101,43 @@ def test_channels_last_cnn_matches_the_plain_layout():
     for parameter, plain_parameter in zip(cnn.parameters(), plain.parameters(), strict=True):
         scale = plain_parameter.grad.abs().max()  # sums of thousands of terms, added in another order: ~1e-6 of it
         assert scale > 0 and (parameter.grad - plain_parameter.grad).abs().max() <= 1e-5 * scale
+
+
+@pytest.mark.parametrize("action_space, use_sde", [
+    (gym.spaces.Discrete(3), False),
+    (gym.spaces.Box(-1, 1, (2,), np.float32), False),
+    (gym.spaces.Box(-1, 1, (2,), np.float32), True),
+])
+def test_compiled_loss_matches_eager(action_space, use_sde):
+    """--compile: the torch.compile'd minibatch loss gives the eager loss, ratios, logged values and gradients,
+    for every ε it is given (one compilation: ε is an input, not a constant)."""
+    obs_space = gym.spaces.Box(-1, 1, (5,), np.float32)
+    torch.manual_seed(7)
+    agent = ActorCritic(obs_space, action_space, [32, 32], "tanh", True, -0.5, use_sde)
+    obs = torch.randn(64, 5)
+    with torch.no_grad():
+        agent.reset_noise(64)
+        dist, _ = agent(obs)
+        actions = dist.sample()
+        old_logprobs = dist.log_prob(actions) + 0.3 * torch.randn(64)  # ratios on both sides of 1 ± ε
+    batch = (obs, actions, old_logprobs, torch.randn(64), torch.randn(64))
+    compiled_loss = compiled(minibatch_loss)
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    for clip_range in (0.2, 0.1, 0.05):
+        results = []
+        for loss_function in (minibatch_loss, compiled_loss):
+            agent.zero_grad()
+            loss, ratio, log_ratio, logged = loss_function(agent, *batch, clip_range=clip_range, vf_coef=0.5,
+                                                           ent_coef=0.01)
+            loss.backward()
+            results.append((loss, ratio, log_ratio, logged, [p.grad.clone() for p in agent.parameters()]))
+        (loss, ratio, log_ratio, logged, grads), (c_loss, c_ratio, c_log_ratio, c_logged, c_grads) = results
+        assert ((ratio - 1).abs() > clip_range).any()  # the clipping is exercised
+        torch.testing.assert_close(c_loss, loss)
+        torch.testing.assert_close(c_ratio, ratio)
+        torch.testing.assert_close(c_log_ratio, log_ratio)
+        torch.testing.assert_close(c_logged, logged)
+        for grad, c_grad in zip(grads, c_grads, strict=True):
+            torch.testing.assert_close(c_grad, grad, rtol=1e-4, atol=1e-6)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
