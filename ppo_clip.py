@@ -544,11 +544,12 @@ def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, 
     """
     num_steps, num_envs = buffer.rewards.shape
     episodes = []
+    buffer.final_values.zero_()
     for step in range(num_steps):
         if step == 0 or (sde_sample_freq > 0 and step % sde_sample_freq == 0):
             agent.reset_noise(num_envs)
         global_step += num_envs
-        with torch.no_grad():
+        with torch.inference_mode():  # no autograd bookkeeping at all (cheaper than no_grad for small batches)
             dist, values = agent(next_obs)
             actions = dist.sample()
             buffer.obs[step] = next_obs
@@ -559,16 +560,15 @@ def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, 
         obs, rewards, terminations, truncations, infos = envs.step(env_actions(actions, envs.single_action_space))
         buffer.rewards[step] = torch.as_tensor(rewards, dtype=torch.float32, device=device)
         buffer.dones[step] = torch.as_tensor(terminations | truncations, dtype=torch.float32, device=device)
-        buffer.final_values[step] = 0.0
         truncated = np.flatnonzero(truncations & ~terminations)  # a termination wins when both are set
         if len(truncated):
             final_obs = obs_to_tensor(np.stack(infos["final_obs"][truncated]), device)
-            with torch.no_grad():
+            with torch.inference_mode():
                 buffer.final_values[step, truncated] = agent.value(final_obs)
         episodes += [(global_step, ret, length) for _, ret, length in env_lib.finished_episodes(infos)]
         next_obs = obs_to_tensor(obs, device)
 
-    with torch.no_grad():
+    with torch.inference_mode():
         buffer.last_values[:] = agent.value(next_obs)
     return next_obs, episodes
 

@@ -11,7 +11,9 @@ thread; the two implementations alternate (and swap who goes first every repeat)
 at one moment penalises both. Env steps per second count construction, rollout and update; imports are left out.
 
 Printed: each implementation's env-steps/s (median and range over repeats), the ratio ours/SB3 (median and range
-of the per-repeat ratios), the ceiling (the same vector env stepped with random actions, no learning), and the peak
+of the per-repeat ratios), and with --compile the same for ours with --compile; the ceiling (the same vector env
+stepped with random actions, no learning; for CarRacing also with gymnasium's own env class, which SB3 steps, where
+ours draws the same frames faster); and the peak
 RSS of each process with its RSS at the end of the first and second half of the run (memory that keeps growing
 shows up as a second half well above the first).
 """
@@ -67,10 +69,10 @@ class RssSampler(threading.Thread):
                 "rss_first_half_end_mb": first[-1], "rss_second_half_end_mb": second[-1]}
 
 
-def measure_ours(config: dict) -> None:
+def measure_ours(config: dict, flags: tuple = ()) -> None:
     import ppo_clip
 
-    options = ppo_clip.build_parser().parse_args(["--no-progress", "--checkpoint-interval", "1e9"])
+    options = ppo_clip.build_parser().parse_args(["--no-progress", "--checkpoint-interval", "1e9", *flags])
     with tempfile.TemporaryDirectory() as run_dir:
         ppo_clip.train(config, Path(run_dir), options)
 
@@ -116,9 +118,11 @@ def measure_sb3(config: dict) -> None:
     model.learn(total_timesteps=config["total_timesteps"])
 
 
-def measure_ceiling(config: dict) -> None:
+def measure_ceiling(config: dict, gymnasium_classes: bool = False) -> None:
     import envs as env_lib
 
+    if gymnasium_classes:  # the env as gymnasium has it, as SB3 steps it (no faster replacement class)
+        env_lib.FASTER_ENTRY_POINTS.clear()
     envs = env_lib.make_vec_env(config, config["num_envs"])
     envs.action_space.seed(0)
     envs.reset(seed=0)
@@ -132,7 +136,9 @@ def worker(kind: str, task: str, iterations: int) -> None:
 
     torch.set_num_threads(1)
     config = config_for(task, iterations)
-    measure = {"ours": measure_ours, "sb3": measure_sb3, "ceiling": measure_ceiling}[kind]
+    measure = {"ours": measure_ours, "ours-compile": lambda config: measure_ours(config, ("--compile",)),
+               "sb3": measure_sb3, "ceiling": measure_ceiling,
+               "ceiling-gymnasium": lambda config: measure_ceiling(config, gymnasium_classes=True)}[kind]
     sampler = RssSampler()
     sampler.start()
     start = time.perf_counter()
@@ -152,6 +158,16 @@ def run_worker(kind: str, task: str, iterations: int) -> dict:
     return json.loads(lines[-1][len("RESULT "):])
 
 
+def gym_spec_replaced(task: str) -> bool:
+    """Whether our make_env steps a faster class than gymnasium's own for this task (CarRacing)."""
+    import gymnasium as gym
+
+    import envs as env_lib
+
+    env_lib.register(task)
+    return gym.spec(task).entry_point in env_lib.FASTER_ENTRY_POINTS
+
+
 def spread(values: list[float]) -> str:
     return f"{statistics.median(values):,.0f} ({min(values):,.0f}–{max(values):,.0f})"
 
@@ -162,8 +178,11 @@ def main() -> int:
     parser.add_argument("--iterations", type=int, default=None,
                         help="PPO iterations per measurement (default: enough for ~20k steps, at least 2)")
     parser.add_argument("--repeats", type=int, default=3, help="measurements of each implementation (default: 3)")
+    parser.add_argument("--compile", action="store_true",
+                        help="also measure ours with --compile (its compilation time included)")
     parser.add_argument("--json", type=Path, help="also write the measurements here")
-    parser.add_argument("--worker", choices=("ours", "sb3", "ceiling"), help=argparse.SUPPRESS)
+    parser.add_argument("--worker", choices=("ours", "ours-compile", "sb3", "ceiling", "ceiling-gymnasium"),
+                        help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.iterations is None:
         batch = config_for(args.task, 1)["total_timesteps"]
@@ -172,25 +191,33 @@ def main() -> int:
         worker(args.worker, args.task, args.iterations)
         return 0
 
-    results = {"ours": [], "sb3": [], "ceiling": []}
+    kinds = ("ours", "ours-compile", "sb3") if args.compile else ("ours", "sb3")
+    results = {kind: [] for kind in kinds}
     for repeat in range(args.repeats):
-        order = ("ours", "sb3") if repeat % 2 == 0 else ("sb3", "ours")
-        for kind in order:
+        for kind in kinds if repeat % 2 == 0 else kinds[::-1]:
             results[kind].append(run_worker(kind, args.task, args.iterations))
-            print(f"  repeat {repeat + 1} {kind:>4}: {results[kind][-1]['sps']:,.0f} steps/s", file=sys.stderr)
-    results["ceiling"].append(run_worker("ceiling", args.task, args.iterations))
+            print(f"  repeat {repeat + 1} {kind:>12}: {results[kind][-1]['sps']:,.0f} steps/s", file=sys.stderr)
+    ceilings = ["ceiling"]
+    if gym_spec_replaced(args.task):
+        ceilings.append("ceiling-gymnasium")
+    for kind in ceilings:
+        results[kind] = [run_worker(kind, args.task, args.iterations)]
 
-    ratios = [o["sps"] / s["sps"] for o, s in zip(results["ours"], results["sb3"], strict=True)]
     steps = results["ours"][0]["steps"]
     print(f"{args.task}: {args.iterations} iterations = {steps:,} env steps per measurement, {args.repeats} repeats, "
           f"1 torch thread, {platform.processor() or platform.machine()}, Python {platform.python_version()}")
-    print(f"  ours      {spread([r['sps'] for r in results['ours']])} steps/s")
-    print(f"  SB3       {spread([r['sps'] for r in results['sb3']])} steps/s")
-    print(f"  ratio     {statistics.median(ratios):.2f}× ({min(ratios):.2f}–{max(ratios):.2f})")
-    print(f"  ceiling   {results['ceiling'][0]['sps']:,.0f} steps/s (env only, random actions)")
-    for kind in ("ours", "sb3"):
+    for kind in kinds:
+        print(f"  {kind:<13}{spread([r['sps'] for r in results[kind]])} steps/s")
+    for kind in kinds[:-1]:
+        ratios = [o["sps"] / s["sps"] for o, s in zip(results[kind], results["sb3"], strict=True)]
+        print(f"  ratio {kind + '/SB3':<17}{statistics.median(ratios):.2f}× ({min(ratios):.2f}–{max(ratios):.2f})")
+    print(f"  ceiling      {results['ceiling'][0]['sps']:,.0f} steps/s (env only, random actions)")
+    if "ceiling-gymnasium" in results:
+        print(f"  ceiling      {results['ceiling-gymnasium'][0]['sps']:,.0f} steps/s with gymnasium's own env class "
+              "(the one SB3 steps)")
+    for kind in kinds:
         last = results[kind][-1]
-        print(f"  memory {kind:>4}: peak RSS {last['peak_rss_mb']:.0f} MiB; RSS at the end of the first half "
+        print(f"  memory {kind:>12}: peak RSS {last['peak_rss_mb']:.0f} MiB; RSS at the end of the first half "
               f"{last['rss_first_half_end_mb']:.0f} MiB, of the second {last['rss_second_half_end_mb']:.0f} MiB")
     if args.json:
         args.json.write_text(json.dumps({"task": args.task, "iterations": args.iterations, **results}, indent=2))
