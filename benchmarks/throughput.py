@@ -69,21 +69,22 @@ class RssSampler(threading.Thread):
                 "rss_first_half_end_mb": first[-1], "rss_second_half_end_mb": second[-1]}
 
 
-def measure_ours(config: dict, flags: tuple = ()) -> None:
+def measure_ours(config: dict, vector_env: str, flags: tuple = ()) -> None:
     import ppo_clip
 
-    options = ppo_clip.build_parser().parse_args(["--no-progress", "--checkpoint-interval", "1e9", *flags])
+    options = ppo_clip.build_parser().parse_args(["--no-progress", "--checkpoint-interval", "1e9",
+                                                  "--vector-env", vector_env, *flags])
     with tempfile.TemporaryDirectory() as run_dir:
         ppo_clip.train(config, Path(run_dir), options)
 
 
-def measure_sb3(config: dict) -> None:
+def measure_sb3(config: dict, vector_env: str) -> None:
     import gymnasium as gym
     import torch.nn as nn
     from sb3_contrib.common.wrappers import TimeFeatureWrapper
     from stable_baselines3 import PPO
     from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
     import envs as env_lib
 
@@ -96,7 +97,7 @@ def measure_sb3(config: dict) -> None:
             env = env_lib.pixel_pipeline(env)
         return env
 
-    venv = DummyVecEnv([make] * config["num_envs"])
+    venv = (DummyVecEnv if vector_env == "sync" else SubprocVecEnv)([make] * config["num_envs"])
     if config["normalize"]:
         venv = VecNormalize(venv, gamma=config["gamma"])
     learning_rate = config["learning_rate"]
@@ -118,12 +119,12 @@ def measure_sb3(config: dict) -> None:
     model.learn(total_timesteps=config["total_timesteps"])
 
 
-def measure_ceiling(config: dict, gymnasium_classes: bool = False) -> None:
+def measure_ceiling(config: dict, vector_env: str, gymnasium_classes: bool = False) -> None:
     import envs as env_lib
 
     if gymnasium_classes:  # the env as gymnasium has it, as SB3 steps it (no faster replacement class)
         env_lib.FASTER_ENTRY_POINTS.clear()
-    envs = env_lib.make_vec_env(config, config["num_envs"])
+    envs = env_lib.make_vec_env(config, config["num_envs"], vector_env)
     envs.action_space.seed(0)
     envs.reset(seed=0)
     for _ in range(config["total_timesteps"] // config["num_envs"]):
@@ -131,27 +132,34 @@ def measure_ceiling(config: dict, gymnasium_classes: bool = False) -> None:
     envs.close()
 
 
-def worker(kind: str, task: str, iterations: int) -> None:
+def worker(kind: str, task: str, iterations: int, vector_env: str) -> None:
     import torch
 
     torch.set_num_threads(1)
-    config = config_for(task, iterations)
-    measure = {"ours": measure_ours, "ours-compile": lambda config: measure_ours(config, ("--compile",)),
+    config = config_for(task, iterations)  # imports ppo_clip
+    # Imports are not timed. torch imports its compiler stack (~2.5 s here) the first time any optimizer is built,
+    # and SB3 imports itself inside measure_sb3: both happen here, before the clock starts.
+    import torch._dynamo  # noqa: F401
+
+    if kind == "sb3":
+        import sb3_contrib  # noqa: F401
+        import stable_baselines3  # noqa: F401
+    measure = {"ours": measure_ours, "ours-compile": lambda *args: measure_ours(*args, ("--compile",)),
                "sb3": measure_sb3, "ceiling": measure_ceiling,
-               "ceiling-gymnasium": lambda config: measure_ceiling(config, gymnasium_classes=True)}[kind]
+               "ceiling-gymnasium": lambda *args: measure_ceiling(*args, gymnasium_classes=True)}[kind]
     sampler = RssSampler()
     sampler.start()
     start = time.perf_counter()
-    measure(config)
+    measure(config, vector_env)
     end = time.perf_counter()
     result = {"kind": kind, "steps": config["total_timesteps"], "seconds": end - start,
               "sps": config["total_timesteps"] / (end - start), **sampler.summary(start, end)}
     print("RESULT " + json.dumps(result))
 
 
-def run_worker(kind: str, task: str, iterations: int) -> dict:
+def run_worker(kind: str, task: str, iterations: int, vector_env: str) -> dict:
     process = subprocess.run([sys.executable, __file__, "--worker", kind, "--task", task, "--iterations",
-                              str(iterations)], capture_output=True, text=True, cwd=ROOT)
+                              str(iterations), "--vector-env", vector_env], capture_output=True, text=True, cwd=ROOT)
     lines = [line for line in process.stdout.splitlines() if line.startswith("RESULT ")]
     if process.returncode != 0 or not lines:
         raise SystemExit(f"{kind} worker failed:\n{process.stderr[-3000:]}")
@@ -178,6 +186,9 @@ def main() -> int:
     parser.add_argument("--iterations", type=int, default=None,
                         help="PPO iterations per measurement (default: enough for ~20k steps, at least 2)")
     parser.add_argument("--repeats", type=int, default=3, help="measurements of each implementation (default: 3)")
+    parser.add_argument("--vector-env", choices=("sync", "async"), default="sync",
+                        help="sync: every env in the trainer's process (ours sync, SB3 DummyVecEnv); async: one "
+                             "process per env (ours async, SB3 SubprocVecEnv) (default: sync)")
     parser.add_argument("--compile", action="store_true",
                         help="also measure ours with --compile (its compilation time included)")
     parser.add_argument("--json", type=Path, help="also write the measurements here")
@@ -188,24 +199,25 @@ def main() -> int:
         batch = config_for(args.task, 1)["total_timesteps"]
         args.iterations = max(2, round(20_000 / batch))
     if args.worker:
-        worker(args.worker, args.task, args.iterations)
+        worker(args.worker, args.task, args.iterations, args.vector_env)
         return 0
 
     kinds = ("ours", "ours-compile", "sb3") if args.compile else ("ours", "sb3")
     results = {kind: [] for kind in kinds}
     for repeat in range(args.repeats):
         for kind in kinds if repeat % 2 == 0 else kinds[::-1]:
-            results[kind].append(run_worker(kind, args.task, args.iterations))
+            results[kind].append(run_worker(kind, args.task, args.iterations, args.vector_env))
             print(f"  repeat {repeat + 1} {kind:>12}: {results[kind][-1]['sps']:,.0f} steps/s", file=sys.stderr)
     ceilings = ["ceiling"]
     if gym_spec_replaced(args.task):
         ceilings.append("ceiling-gymnasium")
     for kind in ceilings:
-        results[kind] = [run_worker(kind, args.task, args.iterations)]
+        results[kind] = [run_worker(kind, args.task, args.iterations, args.vector_env)]
 
     steps = results["ours"][0]["steps"]
     print(f"{args.task}: {args.iterations} iterations = {steps:,} env steps per measurement, {args.repeats} repeats, "
-          f"1 torch thread, {platform.processor() or platform.machine()}, Python {platform.python_version()}")
+          f"{args.vector_env} envs, 1 torch thread, {platform.processor() or platform.machine()}, "
+          f"Python {platform.python_version()}")
     for kind in kinds:
         print(f"  {kind:<13}{spread([r['sps'] for r in results[kind]])} steps/s")
     for kind in kinds[:-1]:
