@@ -2,7 +2,8 @@
 
 Pipeline of one training vector env, innermost first:
 
-    gym.make(env_id)                 the task, with its time limit (TimeLimit) as registered
+    gym.make(env_id)                 the task, with its time limit (TimeLimit) as registered (CarRacing-v3 from
+                                     CullingCarRacing: gymnasium's frames, drawn faster)
     RecordEpisodeStatistics          raw episode return and length, before anything rescales the reward
     TimeFeature (PyBullet)           appends 1 − k/K to the observation
     pixel pipeline (CarRacing)       grayscale, resize to 64×64, stack 4 frames: uint8 of shape (4, 64, 64)
@@ -310,7 +311,7 @@ class VecNormalize(VectorWrapper):
 
 
 class CullingCarRacing(CarRacing):
-    """gymnasium's CarRacing with the same frames, bit for bit, drawn about 3× faster.
+    """gymnasium's CarRacing with the same frames, bit for bit, in about half the time per step (11 → 5.5 ms here).
 
     Each frame, gymnasium's `_render_road` rotates, scales and bounds-checks every grass square and road tile of
     the whole playfield (about 730 polygons) in Python, to draw the 50 or so that are near the screen. Here one

@@ -670,10 +670,13 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
     ratios = torch.empty(epochs, batch_size, device=samples[0].device)  # r of every sample, as it was trained on
     log_ratios = torch.empty_like(ratios)
     losses = torch.empty(epochs * num_minibatches, 4, device=samples[0].device)  # policy, value, entropy, std
+    shuffled = [torch.empty_like(tensor) for tensor in samples]
     for epoch in range(epochs):
-        # One shuffled copy of the batch per epoch; its minibatches are then slices of it, not gathers.
+        # The batch is shuffled into one copy per epoch (the same memory each time); its minibatches are then
+        # slices of it, not gathers.
         permutation = torch.randperm(batch_size, device=samples[0].device)
-        shuffled = [tensor[permutation] for tensor in samples]
+        for tensor, shuffled_tensor in zip(samples, shuffled, strict=True):
+            torch.index_select(tensor, 0, permutation, out=shuffled_tensor)
         for minibatch in range(num_minibatches):
             start = minibatch * minibatch_size
             loss, ratio, log_ratio, logged = loss_function(

@@ -28,6 +28,8 @@ usage: bash run_all.sh [options]
   --timesteps-scale F    multiply every task's budget by F > 0 (default: 1)
   --out DIR              where the runs go (default: runs/paper; with --timesteps-scale F: runs/paper-scaleF)
   --dry-run              print one 'python ppo_clip.py ...' command per run to be made, and run nothing
+  --compile              pass --compile to every run: torch.compile the loss, ~15-25% faster updates for the MLP
+                         tasks after 20-60 s of compilation per run (worth it for the 1e6 and 2e6 step budgets)
   --python PATH          the Python to run with (default: \$PYTHON, or python3 from PATH)
  slurm only:
   --partition P, --time T, --account A
@@ -59,6 +61,7 @@ LAUNCHER="local"
 SCALE="1"
 OUT=""
 DRY_RUN=0
+COMPILE=0
 WAIT=0
 PYTHON_BIN="${PYTHON:-python3}"
 SBATCH_OPTIONS=()
@@ -68,6 +71,7 @@ while (($#)); do
     case "$option" in
         -h | --help) usage; exit 0 ;;
         --dry-run) DRY_RUN=1; shift; continue ;;
+        --compile) COMPILE=1; shift; continue ;;
         --wait) WAIT=1; shift; continue ;;
         --envs | --schedules | --seeds | --jobs | --launcher | --timesteps-scale | --out | --python | --partition | \
             --time | --account | --sbatch-args)
@@ -156,6 +160,9 @@ for i in "${!env_list[@]}"; do
                 --clip-schedule "$schedule" --seed "$seed" --run-dir "$run_dir")"
             if [[ "$SCALE" != 1 ]]; then
                 command+="--total-timesteps ${budgets[$i]} "
+            fi
+            if ((COMPILE)); then
+                command+="--compile "
             fi
             run_dirs+=("$run_dir")
             run_budgets+=("${budgets[$i]}")

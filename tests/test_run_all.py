@@ -63,6 +63,13 @@ def test_timesteps_scale(tmp_path):
     assert budgets["Walker2DBulletEnv-v0"] == 20_000 and budgets["Acrobot-v1"] == 2000
 
 
+def test_compile_reaches_every_run(tmp_path):
+    plain = dry_run(tmp_path, "--envs", "Pendulum-v1", "--seeds", "1,2")
+    compiled = dry_run(tmp_path, "--envs", "Pendulum-v1", "--seeds", "1,2", "--compile")
+    assert len(compiled) == 10 and all(c.split().count("--compile") == 1 for c in compiled)
+    assert [c.replace(" --compile", "") for c in compiled] == plain and not any("--compile" in c for c in plain)
+
+
 @pytest.mark.parametrize("args, words", [
     (["--envs", "CartPole-v1,Pong-v5"], ["--envs", "Pong-v5", "CartPole-v1", "HalfCheetahBulletEnv-v0"]),
     (["--schedules", "cosine"], ["--schedules", "cosine", "movavg"]),
