@@ -1,0 +1,60 @@
+"""ppo_update: every minibatch of every epoch is trained on once, and the logged statistics are the means over
+the minibatches of what each one computed (kept in tensors during the update, summarised once at its end)."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from ppo_clip import ActorCritic, RolloutBuffer, minibatch_loss, ppo_update
+
+CONFIG = {"minibatch_size": 16, "update_epochs": 3, "vf_coef": 0.5, "ent_coef": 0.01, "max_grad_norm": 0.5}
+
+
+@pytest.mark.parametrize("action_space", [gym.spaces.Discrete(3), gym.spaces.Box(-1, 1, (2,), np.float32)])
+def test_statistics_are_means_over_the_minibatches(action_space):
+    obs_space = gym.spaces.Box(-1, 1, (4,), np.float32)
+    torch.manual_seed(3)
+    agent = ActorCritic(obs_space, action_space, [16], "tanh", True, -0.5)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=3e-3, eps=1e-5)
+    buffer = RolloutBuffer(8, 8, obs_space, action_space, "cpu")  # a batch of 64: 4 minibatches per epoch
+    buffer.obs[:] = torch.randn(8, 8, 4)
+    with torch.no_grad():
+        dist, _ = agent(buffer.obs.flatten(0, 1))
+        actions = dist.sample()
+        buffer.actions[:] = actions.view(buffer.actions.shape)
+        buffer.logprobs[:] = (dist.log_prob(actions) + 0.2 * torch.randn(64)).view(8, 8)
+    advantages, returns = torch.randn(8, 8), torch.randn(8, 8)
+
+    calls = []
+
+    def recording_loss(agent, obs, *args, **kwargs):
+        loss, ratio, log_ratio, logged = minibatch_loss(agent, obs, *args, **kwargs)
+        calls.append((obs.clone(), ratio.detach().clone(), log_ratio.detach().clone(), logged.clone()))
+        return loss, ratio, log_ratio, logged
+
+    clip_range = 0.1
+    stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, CONFIG, recording_loss)
+
+    assert len(calls) == 3 * 4
+    every_obs = buffer.obs.flatten(0, 1)
+    for epoch in range(3):  # each epoch trains on every sample exactly once, in a new order
+        seen = torch.cat([obs for obs, *_ in calls[4 * epoch:4 * epoch + 4]])
+        assert not torch.equal(seen, every_obs)
+        assert torch.equal(seen[seen[:, 0].argsort()], every_obs[every_obs[:, 0].argsort()])
+    logged = torch.stack([call[3] for call in calls])
+    assert stats["losses/policy_loss"] == pytest.approx(logged[:, 0].mean().item(), rel=1e-5)
+    assert stats["losses/value_loss"] == pytest.approx(logged[:, 1].mean().item(), rel=1e-5)
+    assert stats["losses/entropy"] == pytest.approx(logged[:, 2].mean().item(), rel=1e-5)
+    kl = [((ratio - 1) - log_ratio).mean().item() for _, ratio, log_ratio, _ in calls]
+    clipped = [((ratio - 1).abs() > clip_range).float().mean().item() for _, ratio, _, _ in calls]
+    assert 0 < np.mean(clipped) < 1  # some ratios leave 1 ± ε, some do not
+    assert stats["losses/approx_kl"] == pytest.approx(np.mean(kl), rel=1e-5, abs=1e-8)
+    assert stats["losses/clipfrac"] == pytest.approx(np.mean(clipped), rel=1e-6)
+    last_epoch = torch.cat([ratio for _, ratio, _, _ in calls[-4:]])
+    assert stats["losses/ratio_deviation"] == pytest.approx((last_epoch - 1).abs().mean().item(), rel=1e-5)
+    if isinstance(action_space, gym.spaces.Box):
+        assert stats["policy/action_std"] == pytest.approx(logged[:, 3].mean().item(), rel=1e-5)
+        assert logged[0, 3].item() == pytest.approx(np.exp(-0.5), rel=1e-5)  # the first step sees the initial σ
+    else:
+        assert "policy/action_std" not in stats
