@@ -194,3 +194,13 @@ def test_progress_bar_shows_steps_rate_clip_range_and_return(tmp_path):
     last = result.stderr.replace("\r", "\n").strip().splitlines()[-1]
     assert "1.02k/1.02k" in last and "step/s" in last
     assert "clip_range=0.200" in last and "mean_return=" in last
+
+
+def test_compile_flag_trains_through_the_compiled_loss(tmp_path):
+    """--compile: the run goes through one torch.compile'd graph for all its updates and writes a normal run."""
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    assert ppo_clip.main([*TINY, "--compile", "--clip-schedule", "linear", "--run-dir", str(tmp_path / "c")]) == 0
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1  # a new ε every update, no recompilation
+    assert len(events(tmp_path / "c").Scalars("losses/policy_loss")) >= 2
+    assert torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["finished"]
