@@ -492,9 +492,13 @@ def make_agent(config: dict, envs, device: torch.device) -> ActorCritic:
                        config["use_sde"]).to(device)
 
 
+def obs_dtype(dtype: np.dtype) -> torch.dtype:
+    """How observations are held in torch: images stay uint8 (the CNN scales them); everything else is float32."""
+    return torch.uint8 if dtype == np.uint8 else torch.float32
+
+
 def obs_to_tensor(obs: np.ndarray, device) -> torch.Tensor:
-    """Images stay uint8 (the CNN scales them); everything else becomes float32."""
-    return torch.as_tensor(obs, dtype=torch.uint8 if obs.dtype == np.uint8 else torch.float32, device=device)
+    return torch.as_tensor(obs, dtype=obs_dtype(obs.dtype), device=device)
 
 
 def env_actions(actions: torch.Tensor, action_space: gym.Space) -> np.ndarray:
@@ -522,8 +526,7 @@ class RolloutBuffer:
             return torch.zeros((num_steps, num_envs, *shape), dtype=dtype, device=device)
 
         discrete = isinstance(action_space, gym.spaces.Discrete)
-        image = observation_space.dtype == np.uint8
-        self.obs = zeros(*observation_space.shape, dtype=torch.uint8 if image else torch.float32)
+        self.obs = zeros(*observation_space.shape, dtype=obs_dtype(observation_space.dtype))
         self.actions = zeros(dtype=torch.long) if discrete else zeros(*action_space.shape)
         self.logprobs = zeros()
         self.rewards = zeros()

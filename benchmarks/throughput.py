@@ -13,9 +13,8 @@ at one moment penalises both. Env steps per second count construction, rollout a
 Printed: each implementation's env-steps/s (median and range over repeats), the ratio ours/SB3 (median and range
 of the per-repeat ratios), and with --compile the same for ours with --compile; the ceiling (the same vector env
 stepped with random actions, no learning; for CarRacing also with gymnasium's own env class, which SB3 steps, where
-ours draws the same frames faster); and the peak
-RSS of each process with its RSS at the end of the first and second half of the run (memory that keeps growing
-shows up as a second half well above the first).
+ours draws the same frames faster); and the peak RSS of each process with its RSS at the end of the first and
+second half of the run (memory that keeps growing shows up as a second half well above the first).
 """
 
 from __future__ import annotations
