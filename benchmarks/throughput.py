@@ -36,10 +36,14 @@ sys.path.insert(0, str(ROOT))
 
 
 def config_for(task: str, iterations: int) -> dict:
+    """The study's settings for `task`, for a run of `iterations` iterations. A task that is not one exits with the
+    trainer's message."""
     import ppo_clip
 
-    options = ppo_clip.build_parser().parse_args(["--env-id", task])
-    config = ppo_clip.resolve_config(options)
+    try:
+        config = ppo_clip.resolve_config(ppo_clip.build_parser().parse_args(["--env-id", task]))
+    except ppo_clip.UsageError as error:
+        raise SystemExit(f"{Path(sys.argv[0]).name}: error: {str(error).replace('--env-id', '--task')}") from None
     config["total_timesteps"] = iterations * config["num_envs"] * config["num_steps"]
     return config
 
@@ -194,6 +198,9 @@ def main() -> int:
     parser.add_argument("--worker", choices=("ours", "ours-compile", "sb3", "ceiling", "ceiling-gymnasium"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args()
+    for flag, value in (("--iterations", args.iterations), ("--repeats", args.repeats)):
+        if value is not None and value < 1:
+            parser.error(f"{flag} must be at least 1, got {value}")
     if args.iterations is None:
         batch = config_for(args.task, 1)["total_timesteps"]
         args.iterations = max(2, round(20_000 / batch))

@@ -1,0 +1,70 @@
+"""The benchmark scripts run and report what they measured (their figures are in benchmarks/README.md)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import breakdown  # noqa: E402
+
+
+def test_kernel_time_counts_the_arithmetic_and_nothing_else():
+    a, b = torch.randn(256, 256), torch.randn(256, 256)
+    assert breakdown.kernel_seconds(lambda: a + b) == 0.0  # bookkeeping-sized elementwise work is not counted
+    products = breakdown.timed(lambda: [a @ b for _ in range(20)], repeats=5)
+    counted = breakdown.kernel_seconds(lambda: [a @ b for _ in range(20)])
+    assert 0.5 * products < counted < 2 * products
+
+
+def test_breakdown_of_a_cartpole_iteration():
+    result = breakdown.breakdown("CartPole-v1", repeats=1, with_compile=False)
+    assert result["batch_size"] == 256 and result["gradient_steps"] == 20  # the study's settings
+    for piece in ("rollout", "gae", "update", "env_in_rollout", "rollout_kernels", "update_kernels"):
+        assert result[piece] > 0, piece
+    # The pieces nest: the env and the kernels are parts of the rollout and the update, and the floor is their sum.
+    assert result["env_in_rollout"] + result["rollout_kernels"] < result["rollout"]
+    assert 0.1 * result["update"] < result["update_kernels"] < result["update"]
+    assert result["floor"] < result["rollout"] + result["gae"] + result["update"]
+
+    text = breakdown.report(result, sb3_sps=1000.0)
+    total_ms = (result["rollout"] + result["gae"] + result["update"]) / 256 * 1e6
+    assert f"total     {total_ms:8.1f} ms" in text
+    assert f"at most {1e3 / (result['floor'] / 256 * 1e6):.2f}×" in text
+
+
+def test_throughput_runs_both_implementations_on_the_same_work(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    pytest.importorskip("sb3_contrib")
+    out = tmp_path / "throughput.json"
+    process = subprocess.run([sys.executable, "benchmarks/throughput.py", "--task", "CartPole-v1", "--iterations",
+                              "1", "--repeats", "1", "--json", str(out)], cwd=ROOT, capture_output=True, text=True)
+    assert process.returncode == 0, process.stderr[-3000:]
+    results = json.loads(out.read_text())
+    assert {"ours", "sb3", "ceiling"} <= results.keys()
+    for kind in ("ours", "sb3", "ceiling"):
+        (measurement,) = results[kind]
+        assert measurement["steps"] == 256 and measurement["sps"] > 0, kind
+        assert measurement["peak_rss_mb"] > 50, kind
+    ratio = results["ours"][0]["sps"] / results["sb3"][0]["sps"]
+    assert f"ratio ours/SB3         {ratio:.2f}×" in process.stdout
+    assert "ceiling" in process.stdout and "peak RSS" in process.stdout
+
+
+@pytest.mark.parametrize("script, args, words", [
+    ("breakdown.py", ["--task", "Foo-v0"], ["--task 'Foo-v0'", "CartPole-v1"]),
+    ("breakdown.py", ["--repeats", "0"], ["--repeats", "at least 1"]),
+    ("throughput.py", ["--task", "Foo-v0"], ["--task 'Foo-v0'", "CarRacing-v3"]),
+    ("throughput.py", ["--iterations", "0"], ["--iterations", "at least 1"]),
+])
+def test_bad_options_name_the_flag(script, args, words):
+    process = subprocess.run([sys.executable, f"benchmarks/{script}", *args], cwd=ROOT, capture_output=True,
+                             text=True)
+    assert process.returncode != 0
+    last_line = process.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in process.stderr and all(word in last_line for word in words), process.stderr
