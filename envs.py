@@ -369,6 +369,15 @@ FASTER_ENTRY_POINTS = {"gymnasium.envs.box2d.car_racing:CarRacing": CullingCarRa
 # --------------------------------------------------------------------------------------------------------------
 
 
+def env_spec(env_id: str) -> gym.envs.registration.EnvSpec:
+    """gymnasium's registered spec of `env_id`, with its class swapped for the one in FASTER_ENTRY_POINTS if there is
+    one (the same env, computed faster)."""
+    spec = gym.spec(env_id)
+    if spec.entry_point in FASTER_ENTRY_POINTS:
+        spec = dataclasses.replace(spec, entry_point=FASTER_ENTRY_POINTS[spec.entry_point])
+    return spec
+
+
 def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, max_episode_steps: int | None = None,
              video_dir: Path | None = None, video_episodes: int = 0):
     """A thunk building one sub-env (for the vector env constructors).
@@ -381,10 +390,8 @@ def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, max_
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # the trainer, which stops cleanly and closes the workers
             signal.signal(signal.SIGTERM, signal.SIG_IGN)
         register(env_id)  # a resumed or evaluated run has not been through resolve_env_id in this process
-        spec = gym.spec(env_id)
-        if spec.entry_point in FASTER_ENTRY_POINTS:  # the same env, computed faster
-            spec = dataclasses.replace(spec, entry_point=FASTER_ENTRY_POINTS[spec.entry_point])
-        env = gym.make(spec, max_episode_steps=max_episode_steps, render_mode="rgb_array" if video_dir else None)
+        env = gym.make(env_spec(env_id), max_episode_steps=max_episode_steps,
+                       render_mode="rgb_array" if video_dir else None)
         if video_dir:  # off-screen frames from env.render(), encoded by moviepy; no display needed
             env = gym.wrappers.RecordVideo(env, str(video_dir), name_prefix="eval", disable_logger=True,
                                            episode_trigger=lambda episode: episode < video_episodes)

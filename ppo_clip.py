@@ -492,6 +492,12 @@ def make_agent(config: dict, envs, device: torch.device) -> ActorCritic:
                        config["use_sde"]).to(device)
 
 
+def make_optimizer(agent: ActorCritic, config: dict) -> torch.optim.Adam:
+    """Adam with eps 1e-5 (SPEC §4). fused: one kernel for the whole parameter update instead of a loop over
+    tensors (the same arithmetic)."""
+    return torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5, fused=True)
+
+
 def obs_dtype(dtype: np.dtype) -> torch.dtype:
     """How observations are held in torch: images stay uint8 (the CNN scales them); everything else is float32."""
     return torch.uint8 if dtype == np.uint8 else torch.float32
@@ -732,8 +738,7 @@ def train(config: dict, run_dir: Path, options: argparse.Namespace, checkpoint: 
     env_state = checkpoint_env_state(checkpoint)
     envs = env_lib.make_vec_env(config, config["num_envs"], options.vector_env, env_state)
     agent = make_agent(config, envs, device)
-    # fused: one kernel for the whole parameter update instead of a loop over tensors (the same arithmetic)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5, fused=True)
+    optimizer = make_optimizer(agent, config)
     schedule = clip_schedule(config)
     loss_function = compiled(minibatch_loss) if options.compile else minibatch_loss
     global_step, iteration = 0, 0

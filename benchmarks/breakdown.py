@@ -75,14 +75,17 @@ def timed(function, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats
 
 
-def breakdown(task: str, repeats: int, with_compile: bool) -> dict:
-    """Seconds per iteration of each piece (see the module docstring)."""
+def breakdown(task: str, repeats: int | None, with_compile: bool) -> dict:
+    """Seconds per iteration of each piece (see the module docstring), each timed over `repeats` calls (None:
+    enough for ~8k env steps, at least 1)."""
     torch.set_num_threads(1)
     config = config_for(task, 1)
+    batch_size = config["num_envs"] * config["num_steps"]
+    repeats = repeats or max(1, 8192 // batch_size)
     device = torch.device("cpu")
     envs = TimedSteps(env_lib.make_vec_env(config, config["num_envs"], "sync"))
     agent = ppo_clip.make_agent(config, envs, device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=config["learning_rate"], eps=1e-5, fused=True)
+    optimizer = ppo_clip.make_optimizer(agent, config)
     buffer = ppo_clip.RolloutBuffer(config["num_steps"], config["num_envs"], envs.single_observation_space,
                                     envs.single_action_space, device)
     obs, _ = envs.reset(seed=config["seed"])
@@ -113,7 +116,6 @@ def breakdown(task: str, repeats: int, with_compile: bool) -> dict:
     seconds["update_kernels"] = kernel_seconds(lambda: update(update_config=one_epoch)) * config["update_epochs"]
     envs.close()
     seconds["floor"] = seconds["env_in_rollout"] + seconds["rollout_kernels"] + seconds["update_kernels"]
-    batch_size = config["num_envs"] * config["num_steps"]
     return {"config": config, "batch_size": batch_size,
             "gradient_steps": config["update_epochs"] * (batch_size // config["minibatch_size"]), **seconds}
 
@@ -156,9 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
-    config = config_for(args.task, 1)
-    repeats = args.repeats or max(1, 8192 // (config["num_envs"] * config["num_steps"]))
-    print(report(breakdown(args.task, repeats, args.compile), args.sb3_sps))
+    print(report(breakdown(args.task, args.repeats, args.compile), args.sb3_sps))
     return 0
 
 

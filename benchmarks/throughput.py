@@ -176,7 +176,7 @@ def gym_spec_replaced(task: str) -> bool:
     import envs as env_lib
 
     env_lib.register(task)
-    return gym.spec(task).entry_point in env_lib.FASTER_ENTRY_POINTS
+    return env_lib.env_spec(task).entry_point != gym.spec(task).entry_point
 
 
 def spread(values: list[float]) -> str:
