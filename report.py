@@ -448,7 +448,7 @@ def learning_curves(runs: list[Run], group: str, schedules: list[str], path: Pat
                 std = np.nanstd(curves, axis=0, ddof=1) if len(curves) > 1 else np.zeros_like(mean)
             sem = std / np.sqrt(np.maximum(valid, 1))
             color = colors.get(schedule)
-            ax.plot(grid, mean, color=color, label=f"{schedule} ({len(curves)} seeds)")
+            ax.plot(grid, mean, color=color, label=f"{schedule} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
             ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.12, linewidth=0)
             ax.fill_between(grid, mean - sem, mean + sem, color=color, alpha=0.35, linewidth=0)
         ax.legend(fontsize=8)
