@@ -420,6 +420,11 @@ def steps_label(value: float, _position=None) -> str:
     return f"{value / 1e3:g}k" if value >= 1e3 else f"{value:g}"
 
 
+def seed_count(count: int) -> str:
+    """A figure legend's seed count: "1 seed", "5 seeds"."""
+    return f"{count} seed{'s' if count > 1 else ''}"
+
+
 def learning_curves(runs: list[Run], group: str, schedules: list[str], path: Path, smooth: int, title: str) -> Path:
     envs = TASK_GROUPS[group]
     figure, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4.2), squeeze=False)
@@ -448,7 +453,7 @@ def learning_curves(runs: list[Run], group: str, schedules: list[str], path: Pat
                 std = np.nanstd(curves, axis=0, ddof=1) if len(curves) > 1 else np.zeros_like(mean)
             sem = std / np.sqrt(np.maximum(valid, 1))
             color = colors.get(schedule)
-            ax.plot(grid, mean, color=color, label=f"{schedule} ({len(curves)} seed{'s' if len(curves) > 1 else ''})")
+            ax.plot(grid, mean, color=color, label=f"{schedule} ({seed_count(len(curves))})")
             ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.12, linewidth=0)
             ax.fill_between(grid, mean - sem, mean + sem, color=color, alpha=0.35, linewidth=0)
         ax.legend(fontsize=8)
@@ -475,7 +480,7 @@ def schedule_figure(path: Path, runs: list[Run], title: str, clip_init: float = 
     for env_id, seeds in used.items():
         mean = seeds.mean(axis=0)
         line, = ax.plot(fractions, mean, linestyle="--", linewidth=1,
-                        label=f"movavg, {env_id} ({len(seeds)} seed{'s' if len(seeds) > 1 else ''})")
+                        label=f"movavg, {env_id} ({seed_count(len(seeds))})")
         if len(seeds) > 1:
             std = seeds.std(axis=0, ddof=1)
             ax.fill_between(fractions, mean - std, mean + std, color=line.get_color(), alpha=0.15, linewidth=0)
