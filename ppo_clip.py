@@ -61,7 +61,7 @@ class Args(runs.RunOptions):
     clip_feed: str = setting(TASK, "last-minibatch", "movavg: the mean |r - 1| fed to the window after each update, "
                              "over its last minibatch (the authors' code) or last epoch", choices=CLIP_FEEDS)
     truncation_bootstrap: bool = setting(TASK, True, "bootstrap a time limit from V(final obs); --no-truncation-"
-                                         "bootstrap: as a termination, as the study's SB3 (< 1.1) did, in run "
+                                         "bootstrap: as a termination, as the study's SB3 (< 1.4.0) did, in run "
                                          f"directories ending in {runs.NO_BOOTSTRAP_SUFFIX}")
     seed: int = setting(TASK, 1, "seeds torch and the environments", low=0)
 
@@ -322,7 +322,7 @@ def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, 
     With SAME_STEP autoreset every step is a real transition: the observation returned for an env whose episode
     just ended is already the first of its next episode, and the ended episode's last observation is in
     infos["final_obs"], to bootstrap a truncation from (unless `truncation_bootstrap` is False, as the study's
-    SB3 < 1.1 ran). gSDE's noise is drawn at the rollout's start and every `sde_sample_freq` steps (-1: never again).
+    SB3 < 1.4.0 ran). gSDE's noise is drawn at the rollout's start and every `sde_sample_freq` steps (-1: never again).
     """
     num_steps, num_envs = buffer.rewards.shape
     episodes = []

@@ -35,7 +35,7 @@ usage: bash run_all.sh [options]
   --out DIR              where the runs go (default: runs/paper; with --timesteps-scale F: runs/paper-scaleF)
   --dry-run              print one 'python ppo_clip.py ...' command per run to be made, and run nothing
   --no-truncation-bootstrap
-                         run as the study's Stable-Baselines3 (< 1.1) did: a time limit ends an episode like a
+                         run as the study's Stable-Baselines3 (< 1.4.0) did: a time limit ends an episode like a
                          termination (no bootstrap from V(final observation)); the runs go to
                          OUT/ENV__SCHEDULE__SEED__no-truncation-bootstrap
   --compile              pass --compile to every run: torch.compile the loss, ~15-25% faster updates for the MLP

@@ -309,6 +309,22 @@ def package_versions() -> dict:
     return versions
 
 
+def cpu_model() -> str:
+    """The processor's name from /proc/cpuinfo (Linux), else platform's."""
+    cpuinfo = Path("/proc/cpuinfo")
+    names = [line.split(":", 1)[1].strip() for line in (cpuinfo.read_text().splitlines() if cpuinfo.exists() else [])
+             if line.startswith("model name")]
+    return names[0] if names else platform.processor() or platform.machine() or "unknown"
+
+
+def session_record(args, device: torch.device, global_step: int) -> dict:
+    """How one session of a run (its start, or a resume) trained: the machine and the flags that change speed or
+    numerics but not the run's settings. summary.json lists them, one per session, so a reader can check them."""
+    return {"from_step": global_step, "to_step": global_step, "train_seconds": 0.0, "cpu": cpu_model(),
+            "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "compile": args.compile,
+            "vector_env": args.vector_env, "device": str(device)}
+
+
 def pack_bytes(data: bytes | None) -> torch.Tensor | None:
     """Bytes as a uint8 tensor, so that checkpoints load with torch.load(weights_only=True)."""
     return None if data is None else torch.frombuffer(bytearray(data), dtype=torch.uint8)
@@ -468,6 +484,9 @@ class Run:
                              dynamic_ncols=True, disable=not args.progress, desc=args.env_id)
         self.stop = StopRequest()
         self.start_time, self.start_step, self.last_save = time.time(), self.global_step, time.time()
+        earlier_sessions = [] if checkpoint is None else checkpoint.get(  # older checkpoints: one, not recorded
+            "sessions", [{"from_step": 0, "to_step": self.global_step, "recorded": False}])
+        self.sessions = [*earlier_sessions, session_record(args, device, self.global_step)]
         return self
 
     def __enter__(self):
@@ -514,6 +533,7 @@ class Run:
             self.last_save = time.time()
 
     def save(self, global_step: int, iteration: int, next_obs: torch.Tensor, finished: bool) -> dict:
+        self.sessions[-1].update(to_step=global_step, train_seconds=round(time.time() - self.start_time, 1))
         state = {
             "format": CHECKPOINT_FORMAT, "config": saved_settings(self.args), "finished": finished,
             "global_step": global_step, "iteration": iteration,
@@ -524,6 +544,7 @@ class Run:
             "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
             "env_state": pack_bytes(env_lib.env_state(self.envs)),
             "train_seconds": self.train_seconds + time.time() - self.start_time,
+            "sessions": self.sessions,
         }
         self.writer.flush()  # every event up to the checkpoint's step is on disk before the checkpoint says so
         save_checkpoint(state, self.run_dir / "checkpoint.pt")
@@ -540,7 +561,8 @@ class Run:
               + (f"{np.mean(self.recent_returns):.1f}" if self.recent_returns else "none finished"))
         if finished:  # small, so that a copy of the run without its checkpoint still says that it finished
             summary = {"finished": True, "global_step": global_step, "iterations": iteration,
-                       "train_seconds": round(state["train_seconds"], 1)}
+                       "train_seconds": round(state["train_seconds"], 1), "resumes": len(self.sessions) - 1,
+                       "sessions": self.sessions}
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         else:
             print(f"Interrupted: checkpoint saved; continue with --resume --run-dir {self.run_dir}")

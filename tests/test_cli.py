@@ -111,6 +111,17 @@ def test_run_directory_contents(tiny_run):
     assert runs.run_status(tiny_run) == "finished"
 
 
+def test_summary_records_how_the_run_was_made(tiny_run):
+    summary = json.loads((tiny_run / "summary.json").read_text())
+    assert summary["resumes"] == 0
+    [session] = summary["sessions"]
+    assert session["from_step"] == 0 and session["to_step"] == 1024
+    assert session["compile"] is False and session["vector_env"] == "sync" and session["device"] == "cpu"
+    assert session["torch_threads"] == 1 and session["cpu_count"] >= 1
+    assert session["cpu"] == runs.cpu_model() and session["cpu"] not in ("", "unknown")
+    assert 0 < session["train_seconds"] <= summary["train_seconds"]
+
+
 def test_updates_csv_matches_tensorboard(tiny_run):
     with open(tiny_run / "updates.csv", newline="") as file:
         rows = list(csv.DictReader(file))
@@ -232,6 +243,7 @@ def test_async_envs_give_the_same_run(tmp_path):
         assert ppo_clip.main([*TINY, "--vector-env", vector_env, "--run-dir", str(tmp_path / vector_env)]) == 0
     assert (tmp_path / "sync" / "episodes.csv").read_text() == (tmp_path / "async" / "episodes.csv").read_text()
     assert torch.load(tmp_path / "async" / "checkpoint.pt", weights_only=True)["env_state"] is None
+    assert json.loads((tmp_path / "async" / "summary.json").read_text())["sessions"][0]["vector_env"] == "async"
 
 
 @pytest.mark.slow
@@ -252,3 +264,4 @@ def test_compile_flag_trains_through_the_compiled_loss(tmp_path):
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1  # a new ε every update, no recompilation
     assert len(events(tmp_path / "c").Scalars("losses/policy_loss")) >= 2
     assert torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["finished"]
+    assert json.loads((tmp_path / "c" / "summary.json").read_text())["sessions"][0]["compile"] is True

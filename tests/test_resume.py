@@ -1,5 +1,6 @@
 """Interrupted runs: Ctrl-C and crashes leave a usable checkpoint, and --resume ends where an uninterrupted run ends."""
 
+import json
 import signal
 import subprocess
 import sys
@@ -77,6 +78,11 @@ def test_ctrl_c_then_resume_gives_the_same_weights(tmp_path):
     assert finish(reference)[0] == 0
     assert_same_run(tmp_path / "interrupted", tmp_path / "reference")
     assert clip_range_steps(tmp_path / "interrupted") == [256 * k for k in range(1, 65)]
+    summary = json.loads((tmp_path / "interrupted" / "summary.json").read_text())
+    assert summary["resumes"] == 1
+    first, second = summary["sessions"]
+    assert first["from_step"] == 0 and first["to_step"] == second["from_step"] == state["global_step"]
+    assert second["to_step"] == 16384
 
 
 def test_crash_then_resume_gives_the_same_weights(tmp_path):
