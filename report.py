@@ -3,43 +3,40 @@
     python report.py results                                  # writes results/report/
     python report.py runs/paper --out DIR --reference references/article_tables.tsv
     python report.py results --reference references/article_tables.tsv --reference references/authors_runs.tsv \
-        --readme README.md                                    # results/report/ and the README's Results tables
+        --readme results/README.md                            # results/report/ and the tables of results/README.md
 
-Reads every run directory under RUNS_DIR (config.json, episodes.csv, updates.csv, and summary.json or checkpoint.pt
-to know that it finished) and writes, for each time-limit variant of the runs (the default, which bootstraps a
-truncated episode, and --no-truncation-bootstrap, the study's handling; its files end in
-__no-truncation-bootstrap):
+Reads every run directory under RUNS_DIR (config.json, episodes.csv, updates.csv, summary.json or checkpoint.pt)
+and writes, for each time-limit variant (bootstrapped, the default; --no-truncation-bootstrap, the study's handling,
+whose files end in __no-truncation-bootstrap), tables as NAME.md and NAME.csv, and figures:
 
-    metric_I.md / .csv        Metric I: mean return over all training episodes, task × strategy, mean ± std over seeds
-    metric_II.md / .csv       Metric II: mean return of the last 100 training episodes, the same way
-    metric_I_vs_REF.md / .csv, metric_II_vs_REF.md / .csv
-                              with --reference: ours beside the reference's mean ± std, and whether they agree
-    best_counts.md / .csv     per strategy: in how many tasks it had the best mean, per metric
-    bootstrap_ci.md / .csv    95% bootstrap CI of Metric II(strategy) − Metric II(constant), per task
-    improvement.md / .csv / .png
-                              probability that each strategy improves on constant (rliable), with 95% stratified
-                              bootstrap CIs, over the tasks that have the most seeds
-    compute.md / .csv         training time per task, in core-hours
-    curves_classic.png, curves_box2d.png, curves_pybullet.png
-                              learning curves: mean over seeds, a light std band and a dark standard-error band
-    schedules.png             the five strategies, ε against t/T, with the ε that the movavg runs used
+    metric_I, metric_II       Metric I (mean return of all training episodes) and II (of the last 100): task ×
+                              strategy, mean ± std over seeds
+    metric_I_vs_REF, ...      with --reference: ours beside the reference's cell ("—" if it has none), and a mark
+    best_counts               per strategy and metric: in how many tasks it had the best mean
+    welch_ci                  95% Welch t interval of Metric II(strategy) − Metric II(constant), per task
+    improvement[_GROUP]       (and .png) P(strategy improves on constant), rliable, 95% stratified bootstrap CIs,
+                              over the tasks where every strategy has the most seeds (≥ 3), and each group's share
+    compute                   training time per task, its speed, the CPUs and whether the loss was compiled
+    curves_GROUP.png          learning curves per task group: mean over seeds, light band ± std, dark band ± s.e.
+    schedules.png             ε against t/T, a panel per ε0; a strategy whose ε follows the run: the ε its runs used
     clipped_objective.png     the clipped objective against r for Â > 0 and Â < 0 at a few t
     report.md                 all tables, and the runs that are missing or incomplete
 
-Returns are the raw environment returns that the runs logged. Std is the sample std over seeds (ddof 1).
-A run counts only when it finished; the report names every run that is missing (another run has its task,
-strategy and seed values, but it is not there) or incomplete, instead of quietly averaging fewer seeds.
+The tasks, strategies and task groups come from envs.study_tasks(), schedules.SCHEDULES and envs.TASK_GROUPS:
+a strategy or task registered there appears in every table and figure. Returns are the raw environment returns
+that the runs logged. Std is the sample std over seeds (ddof 1). A run counts only when it finished; the report
+names every run that is missing (another run has its task, strategy and seed values, but it is not there) or
+incomplete, instead of quietly averaging fewer seeds.
 
-Agreement with a reference (the mark after each pair of numbers):
-    ≈  they agree;  ↑ / ↓  ours is higher / lower beyond what the spread explains;  ?  nothing to tell it with.
-    - Ours over n ≥ 2 seeds, the reference's std over seeds (the article's Table III): Welch's t-test from the two
-      means, stds and seed counts (scipy's ttest_ind_from_stats); they agree when p ≥ 0.05.
-    - Ours over n ≥ 2 seeds, the reference's std over episodes (the article's Table II, the authors' runs): that std
-      says nothing of how a seed's mean varies, so our seeds' spread s stands for both sides. They agree when the
-      reference's mean of m seeds lies in ours' 95% prediction interval for such a mean:
-      mean ± t(0.975, n − 1) · s · sqrt(1/n + 1/m).
-    - Ours over one seed: it agrees when it lies within 2 of the reference's stds of its mean, if that std is over
-      seeds; otherwise there is no seed spread on either side, and the mark is ?.
+Agreement with a reference, the mark after each pair of numbers: ≈ they agree; ↑ / ↓ ours is higher / lower
+beyond what the spread explains.
+    - n ≥ 3 seeds of ours, the reference's std over seeds (the article's Table III): Welch's t-test from the two
+      means, stds and seed counts (scipy's ttest_ind_from_stats); ≈ when p ≥ 0.05.
+    - n ≥ 3 seeds, the reference's std over episodes (Table II, the authors' runs), which says nothing of how a
+      seed's mean varies: ≈ when its mean of m seeds lies in our seeds' 95% prediction interval for such a mean,
+      mean ± t(0.975, n − 1) · s · sqrt(1/n + 1/m), s our seeds' std.
+    - One seed, the reference's std over seeds: the weak check, in parentheses, (≈) when within 2 of its stds.
+    - Two seeds (t(0.975, 1) = 12.7 tells nothing), or one seed against a std over episodes: no mark.
 """
 
 from __future__ import annotations
@@ -52,6 +49,8 @@ import math
 import re
 import sys
 import warnings
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -66,15 +65,17 @@ from scipy import stats  # noqa: E402
 
 from envs import TASK_GROUPS, study_tasks  # noqa: E402
 from runs import NO_BOOTSTRAP_SUFFIX, run_status  # noqa: E402
-from schedules import SCHEDULES, make_clip_schedule  # noqa: E402
+from schedules import SCHEDULES, ClipSchedule, make_clip_schedule  # noqa: E402
 
 LAST_EPISODES = 100  # Metric II
 BASELINE = "constant"
 METRICS = {"I": "metric_one", "II": "metric_two"}
+MIN_SEEDS = 3  # on our side, for a mark, a confidence interval or a probability of improvement
 # Variants of the runs, by config["truncation_bootstrap"]: (file-name suffix, title).
 VARIANTS = {True: ("", "time limits bootstrapped (the default)"),
             False: (NO_BOOTSTRAP_SUFFIX, "time limits as terminations, as the study's Stable-Baselines3 ran")}
 IMPROVEMENT_RESAMPLES = 5000
+NOT_RECORDED = "not recorded"  # runs made before summary.json listed their sessions
 
 
 class ReportError(Exception):
@@ -94,6 +95,8 @@ class Run:
     train_seconds: float = float("nan")
     clip_steps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # global step of each update
     clip_ranges: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the ε it used
+    clip_init: float = 0.2  # ε0
+    sessions: list[dict] | None = None  # summary.json's record of how each session trained (None: not recorded)
 
     @property
     def metric_one(self) -> float:
@@ -104,9 +107,7 @@ class Run:
         return float(self.returns[-LAST_EPISODES:].mean())
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Reading runs and references
-# ----------------------------------------------------------------------------------------------------------------
+# ---- Reading runs and references -------------------------------------------------------------------------------------
 
 
 def load_runs(runs_dir: Path) -> tuple[list[Run], list[str]]:
@@ -127,10 +128,11 @@ def load_runs(runs_dir: Path) -> tuple[list[Run], list[str]]:
                             f"{run_dir.relative_to(runs_dir)}")
             continue
         clip_steps, clip_ranges = read_columns(run_dir / "updates.csv", "global_step", "clip_range")
-        summary = run_dir / "summary.json"
-        seconds = json.loads(summary.read_text())["train_seconds"] if summary.exists() else float("nan")
+        summary_path = run_dir / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         runs.append(Run(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir, key[3],
-                        seconds, clip_steps, clip_ranges))
+                        summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
+                        config.get("clip_init", Run.clip_init), summary.get("sessions")))
     for variant in {key[3] for key in keys}:
         variant_keys = {key for key in keys if key[3] == variant}
         envs, schedules, seeds = ({key[i] for key in variant_keys} for i in range(3))
@@ -188,27 +190,13 @@ def read_reference(path: Path) -> Reference:
     return Reference(names.pop(), cells)
 
 
-def check_reference(reference: Reference, path: Path, envs: list[str], schedules: list[str]) -> None:
-    """Every task and strategy of the runs must be in the reference, for both metrics."""
-    for metric, env_id, schedule in itertools.product(METRICS, envs, schedules):
-        if (metric, env_id, schedule) not in reference.cells:
-            known_envs = sorted({key[1] for key in reference.cells})
-            known = sorted({key[2] for key in reference.cells})
-            what = (f"task {env_id} (it has {', '.join(known_envs)})" if env_id not in known_envs else
-                    f"strategy {schedule} (it has {', '.join(known)})" if schedule not in known else
-                    f"Metric {metric} of {env_id} {schedule}")
-            raise ReportError(f"--reference {path}: has no {what}; the runs have it")
-
-
 def ordered(values, order) -> list:
     """`values` in the order of `order`, then any others sorted."""
     values = set(values)
     return [v for v in order if v in values] + sorted(values - set(order))
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Tables
-# ----------------------------------------------------------------------------------------------------------------
+# ---- Statistics ------------------------------------------------------------------------------------------------------
 
 
 def per_cell(runs: list[Run], metric: str) -> dict[tuple[str, str], np.ndarray]:
@@ -223,45 +211,11 @@ def mean_std(values: np.ndarray) -> tuple[float, float]:
     return float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else float("nan")
 
 
-def best_counts(cells: dict, envs: list[str], schedules: list[str]) -> dict[str, int]:
-    """Per strategy, the number of tasks where its mean was the highest (ties count for each tied strategy)."""
-    counts = dict.fromkeys(schedules, 0)
-    for env_id in envs:
-        means = {s: cells[(env_id, s)].mean() for s in schedules if (env_id, s) in cells}
-        if means:
-            best = max(means.values())
-            for schedule, mean in means.items():
-                counts[schedule] += bool(np.isclose(mean, best))
-    return counts
-
-
-def bootstrap_difference(values: np.ndarray, baseline: np.ndarray, resamples: int = 10_000) -> tuple[float, float]:
-    """95% percentile-bootstrap CI of mean(values) − mean(baseline), resampling seeds within each group (scipy)."""
-    result = stats.bootstrap((values, baseline), lambda x, y, axis: x.mean(axis) - y.mean(axis), vectorized=True,
-                             paired=False, n_resamples=resamples, confidence_level=0.95, method="percentile",
-                             rng=np.random.default_rng(0))
-    return float(result.confidence_interval.low), float(result.confidence_interval.high)
-
-
-def write_table(out: Path, name: str, header: list[str], rows: list[list[str]], title: str) -> str:
-    """`name`.csv and `name`.md; returns the Markdown."""
-    with open(out / f"{name}.csv", "w", newline="") as file:
-        csv.writer(file).writerows([header, *rows])
-    return markdown_table(out / f"{name}.md", header, rows, title)
-
-
-def markdown_table(path: Path, header: list[str], rows: list[list[str]], title: str) -> str:
-    markdown = "\n".join([f"### {title}", "", "| " + " | ".join(header) + " |",
-                          "|" + "---|" * len(header), *("| " + " | ".join(row) + " |" for row in rows)])
-    path.write_text(markdown + "\n")
-    return markdown
-
-
 def agreement(values: np.ndarray, reference: tuple[float, float, int, str]) -> str:
-    """≈, ↑, ↓ or ?: whether our seeds' metric agrees with a reference cell (the rules are in the docstring above)."""
+    """≈, ↑, ↓, one seed's (≈), (↑), (↓), or "": whether our seeds agree with a reference cell (rules: above)."""
     ref_mean, ref_std, ref_seeds, std_over = reference
     mean = float(values.mean())
-    if len(values) >= 2:
+    if len(values) >= MIN_SEEDS:
         std = float(values.std(ddof=1))
         if std_over == "seeds" and ref_seeds >= 2:
             if std == 0 and ref_std == 0:
@@ -272,111 +226,31 @@ def agreement(values: np.ndarray, reference: tuple[float, float, int, str]) -> s
         else:
             half_width = stats.t.ppf(0.975, len(values) - 1) * std * math.sqrt(1 / len(values) + 1 / ref_seeds)
             agrees = abs(mean - ref_mean) <= half_width
-    elif std_over == "seeds":
-        agrees = abs(mean - ref_mean) <= 2 * ref_std
-    else:
-        return "?"
-    return "≈" if agrees else "↑" if mean > ref_mean else "↓"
+        return "≈" if agrees else "↑" if mean > ref_mean else "↓"
+    if len(values) == 1 and std_over == "seeds":
+        return "(≈)" if abs(mean - ref_mean) <= 2 * ref_std else "(↑)" if mean > ref_mean else "(↓)"
+    return ""
 
 
-def ours(values: np.ndarray, most_seeds: int) -> str:
-    mean, std = mean_std(values)
-    cell = f"{mean:.1f} ± {std:.1f}" if len(values) > 1 else f"{mean:.1f}"
-    return cell + (f" (n={len(values)})" if len(values) < most_seeds else "")
+def welch_interval(values: np.ndarray, baseline: np.ndarray, confidence: float = 0.95) -> tuple[float, float]:
+    """Welch's t interval of mean(values) − mean(baseline) (scipy), the marks' test; no spread: the difference."""
+    if np.ptp(values) == np.ptp(baseline) == 0:
+        return (float(values.mean() - baseline.mean()),) * 2
+    interval = stats.ttest_ind(values, baseline, equal_var=False).confidence_interval(confidence)
+    return float(interval.low), float(interval.high)
 
 
-def tables(runs: list[Run], envs: list[str], schedules: list[str], out: Path, suffix: str, title: str,
-           references: list[Reference]) -> list[str]:
-    all_cells = {label: per_cell(runs, metric) for label, metric in METRICS.items()}
-    most_seeds = max(len(values) for values in all_cells["I"].values())
-    sections = []
-    for label, cells in all_cells.items():
-        what = "all training episodes" if label == "I" else f"the last {LAST_EPISODES} training episodes"
-        rows = [[env_id, *(ours(cells[(env_id, s)], most_seeds) if (env_id, s) in cells else "—" for s in schedules)]
-                for env_id in envs]
-        sections.append(write_table(out, f"metric_{label}{suffix}", ["task", *schedules], rows,
-                                    f"Metric {label}: mean return of {what} (mean ± std over seeds); {title}"))
-        for reference in references:
-            rows, csv_rows, marks = [], [], []
-            for env_id in envs:
-                row = [env_id]
-                for schedule in schedules:
-                    values = cells.get((env_id, schedule))
-                    ref = reference.cells[(label, env_id, schedule)]
-                    if values is None:
-                        row.append("—")
-                        continue
-                    mark = agreement(values, ref)
-                    marks.append(mark)
-                    row.append(f"{ours(values, most_seeds)} · {ref[0]:.1f} ± {ref[1]:.1f} {mark}")
-                    mean, std = mean_std(values)
-                    csv_rows.append([env_id, schedule, f"{mean:.3f}", f"{std:.3f}", str(len(values)), f"{ref[0]:.3f}",
-                                     f"{ref[1]:.3f}", str(ref[2]), ref[3], mark])
-                rows.append(row)
-            name = f"metric_{label}_vs_{reference.name}{suffix}"
-            with open(out / f"{name}.csv", "w", newline="") as file:
-                csv.writer(file).writerows([["task", "strategy", "mean", "std", "seeds", "ref_mean", "ref_std",
-                                             "ref_seeds", "ref_std_over", "agreement"], *csv_rows])
-            tally = ", ".join(f"{marks.count(m)} {m}" for m in ("≈", "↑", "↓", "?") if marks.count(m))
-            sections.append(markdown_table(out / f"{name}.md", ["task", *schedules], rows,
-                                           f"Metric {label}, ours · {reference.name.replace('_', ' ')} "
-                                           f"(mean ± std); {title}; {tally}"))
-
-    counts = {label: best_counts(cells, envs, schedules) for label, cells in all_cells.items()}
-    rows = [[schedule, str(counts["I"][schedule]), str(counts["II"][schedule])] for schedule in schedules]
-    sections.append(write_table(out, f"best_counts{suffix}", ["strategy", "Metric I", "Metric II"], rows,
-                                f"Tasks in which each strategy had the best mean; {title}"))
-
-    rows = []
-    for env_id, schedule in itertools.product(envs, schedules):
-        values, baseline = all_cells["II"].get((env_id, schedule)), all_cells["II"].get((env_id, BASELINE))
-        if schedule == BASELINE or values is None or baseline is None:
-            continue
-        difference = values.mean() - baseline.mean()
-        if len(values) < 2 or len(baseline) < 2:
-            rows.append([env_id, schedule, f"{difference:.1f}", "—", "—", "needs 2 seeds or more"])
-            continue
-        low, high = bootstrap_difference(values, baseline)
-        verdict = "better" if low > 0 else "worse" if high < 0 else "no clear difference"
-        rows.append([env_id, schedule, f"{difference:.1f}", f"{low:.1f}", f"{high:.1f}", verdict])
-    sections.append(write_table(out, f"bootstrap_ci{suffix}",
-                                ["task", "strategy", "difference", "CI low", "CI high", "reading"], rows,
-                                f"Metric II minus {BASELINE}'s: 95% bootstrap confidence interval over seeds; {title}"))
-
-    improvement = probability_of_improvement(all_cells["II"], envs, schedules)
-    if improvement is not None:
-        tasks, estimates = improvement
-        rows = [[schedule, f"{point:.2f}", f"{low:.2f}", f"{high:.2f}"] for schedule, (point, low, high)
-                in estimates.items()]
-        sections.append(write_table(out, f"improvement{suffix}", ["strategy", "P(improves on constant)", "CI low",
-                                                                 "CI high"], rows,
-                                    f"Probability that a run of the strategy has a higher Metric II than a run of "
-                                    f"{BASELINE} on the same task (rliable), mean over {', '.join(tasks)}, with "
-                                    f"95% stratified bootstrap CIs; {title}"))
-        improvement_figure(out / f"improvement{suffix}.png", estimates, tasks, title)
-
-    seconds = {}
-    for run in runs:
-        seconds.setdefault(run.env_id, []).append(run.train_seconds)
-    timed = {env_id: not np.isnan(values).any() for env_id, values in seconds.items()}  # summary.json: all of them
-    rows = [[env_id, str(len(seconds[env_id])), f"{np.sum(seconds[env_id]) / 3600:.2f}" if timed[env_id] else "—",
-             f"{np.mean(seconds[env_id]) / 60:.1f}" if timed[env_id] else "—"] for env_id in envs]
-    sections.append(write_table(out, f"compute{suffix}", ["task", "runs", "core-hours", "minutes per run"], rows,
-                                f"Training time (one core per run, summed over resumes; evaluation not included); "
-                                f"{title}"))
-    return sections
+def improvement_probability(scores: np.ndarray, baseline_scores: np.ndarray) -> float:
+    """rliable's metrics.probability_of_improvement, vectorised (its scipy call per task and resample took 95% of the
+    report's time): per task, the share of pairs of runs (ties: half) where X's is higher. Scores: (runs, tasks)."""
+    pairs = scores[:, None, :] - baseline_scores[None, :, :]
+    return float(np.mean((pairs > 0).mean(axis=(0, 1)) + 0.5 * (pairs == 0).mean(axis=(0, 1))))
 
 
-def probability_of_improvement(cells: dict, envs: list[str], schedules: list[str]):
-    """rliable's P(X > Y) of each strategy over the baseline: per task the Mann-Whitney probability that a run of X
-    beats a run of Y, averaged over the tasks in which every strategy has the most seeds (at least 3); CIs from
-    rliable's stratified bootstrap (runs resampled within each task). None without such tasks or a baseline."""
-    counts = {key: len(values) for key, values in cells.items()}
-    most = max(counts.values())
-    tasks = [env_id for env_id in envs if all(counts.get((env_id, s)) == most for s in schedules)]
-    if most < 3 or not tasks or BASELINE not in schedules:
-        return None
-    from rliable import library, metrics  # slow to import (pandas, seaborn, arch): only when needed
+def probability_of_improvement(cells: dict, tasks: list[str], schedules: list[str]) -> dict:
+    """{strategy: (P(X > baseline), 95% CI)} over `tasks` (the same seed count everywhere), with rliable's stratified
+    bootstrap (runs resampled within each task)."""
+    from rliable import library  # slow to import (pandas, seaborn, arch): only when needed
 
     def scores(schedule):
         return np.stack([cells[(env_id, schedule)] for env_id in tasks], axis=1)  # (seeds, tasks)
@@ -389,18 +263,199 @@ def probability_of_improvement(cells: dict, envs: list[str], schedules: list[str
     try:
         with warnings.catch_warnings():  # arch's notice that RandomState will give way to Generator
             warnings.simplefilter("ignore", FutureWarning)
-            points, intervals = library.get_interval_estimates(pairs, metrics.probability_of_improvement,
+            points, intervals = library.get_interval_estimates(pairs, improvement_probability,
                                                                reps=IMPROVEMENT_RESAMPLES,
                                                                random_state=np.random.RandomState(0))
     finally:
         np.random.set_state(global_state)
-    return tasks, {schedule: (float(np.squeeze(points[schedule])), float(intervals[schedule][0].item()),
-                              float(intervals[schedule][1].item())) for schedule in pairs}
+    return {schedule: (float(np.squeeze(points[schedule])), float(intervals[schedule][0].item()),
+                       float(intervals[schedule][1].item())) for schedule in pairs}
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Figures
-# ----------------------------------------------------------------------------------------------------------------
+def tally(values: list[str]) -> str:
+    """'a' if every value is a; else 'a (3); b (2)', most frequent first."""
+    counts = Counter(values).most_common()
+    return counts[0][0] if len(counts) == 1 else "; ".join(f"{value} ({count})" for value, count in counts)
+
+
+def how_made(run: Run) -> tuple[str, str]:
+    """The CPUs a run trained on, and whether its loss was compiled (yes, no, mixed), from summary.json's sessions."""
+    sessions, flags = run.sessions or [{}], {session.get("compile") for session in run.sessions or [{}]}
+    return (" + ".join(sorted({session.get("cpu", NOT_RECORDED) for session in sessions})),
+            NOT_RECORDED if None in flags else "mixed" if len(flags) > 1 else "yes" if flags.pop() else "no")
+
+
+# ---- Tables: each function writes its tables for one time-limit variant of the runs and returns their Markdown -------
+
+
+@dataclass
+class Variant:
+    """One time-limit variant's runs, and what every table function reads of them."""
+
+    runs: list[Run]
+    envs: list[str]  # its tasks, in the study's order
+    schedules: list[str]  # its strategies, in the registry's order
+    out: Path
+    suffix: str  # of its file names
+    title: str
+    references: list[Reference]
+    cells: dict = field(init=False)  # metric label → (task, strategy) → the metric of each seed
+
+    def __post_init__(self):
+        self.cells = {label: per_cell(self.runs, metric) for label, metric in METRICS.items()}
+        self.most_seeds = max(len(values) for values in self.cells["I"].values())
+
+    def ours(self, values: np.ndarray) -> str:
+        """Mean ± std over seeds, with the seed count where it is below the most, or too few for a mark."""
+        mean, std = mean_std(values)
+        cell = f"{mean:.1f} ± {std:.1f}" if len(values) > 1 else f"{mean:.1f}"
+        return cell + (f" (n={len(values)})" if len(values) < max(self.most_seeds, MIN_SEEDS) else "")
+
+    def write(self, name: str, header: list[str], rows: list[list[str]], title: str, csv_rows=None) -> str:
+        """NAME.csv (`csv_rows`, else `rows`) and NAME.md, with the variant's suffix; returns the Markdown."""
+        path = self.out / f"{name}{self.suffix}"
+        with open(path.with_suffix(".csv"), "w", newline="") as file:
+            csv.writer(file).writerows(csv_rows or [header, *rows])
+        return write_markdown(path.with_suffix(".md"), header, rows, f"{title}; {self.title}")
+
+
+def write_markdown(path: Path, header: list[str], rows: list[list[str]], title: str) -> str:
+    markdown = "\n".join([f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+                          *("| " + " | ".join(row) + " |" for row in rows)])
+    path.write_text(markdown + "\n")
+    return markdown
+
+
+def metric_tables(variant: Variant) -> list[str]:
+    sections = []
+    for label, cells in variant.cells.items():
+        what = "all training episodes" if label == "I" else f"the last {LAST_EPISODES} training episodes"
+        rows = [[env_id, *(variant.ours(cells[(env_id, s)]) if (env_id, s) in cells else "—"
+                           for s in variant.schedules)] for env_id in variant.envs]
+        sections.append(variant.write(f"metric_{label}", ["task", *variant.schedules], rows,
+                                      f"Metric {label}: mean return of {what} (mean ± std over seeds)"))
+    return sections
+
+
+def beside(variant: Variant, label: str, reference: Reference, env_id: str, schedule: str) -> tuple[str, list]:
+    """One cell of ours beside a reference's, with its mark ("—" where either has none), and its CSV row."""
+    values, ref = variant.cells[label].get((env_id, schedule)), reference.cells.get((label, env_id, schedule))
+    if values is None or ref is None:
+        return "—" if values is None else f"{variant.ours(values)} · —", []
+    mark, (mean, std) = agreement(values, ref), mean_std(values)
+    return (f"{variant.ours(values)} · {ref[0]:.1f} ± {ref[1]:.1f} {mark}".rstrip(),
+            [env_id, schedule, f"{mean:.3f}", f"{std:.3f}", str(len(values)), f"{ref[0]:.3f}", f"{ref[1]:.3f}",
+             str(ref[2]), ref[3], mark])
+
+
+def reference_tables(variant: Variant) -> list[str]:
+    sections = []
+    for label, reference in itertools.product(variant.cells, variant.references):
+        cells = [[beside(variant, label, reference, env_id, s) for s in variant.schedules] for env_id in variant.envs]
+        rows = [[env_id, *(text for text, _ in row)] for env_id, row in zip(variant.envs, cells, strict=True)]
+        csv_rows = [csv_row for row in cells for _, csv_row in row if csv_row]
+        marks = [csv_row[-1] for csv_row in csv_rows]
+        counted = ", ".join(f"{marks.count(m)} {m}" for m in ("≈", "↑", "↓", "(≈)", "(↑)", "(↓)") if marks.count(m))
+        unmarked = f", {marks.count('')} without a mark (too few seeds)" if "" in marks else ""
+        header = ["task", "strategy", "mean", "std", "seeds", "ref_mean", "ref_std", "ref_seeds", "ref_std_over",
+                  "agreement"]
+        sections.append(variant.write(f"metric_{label}_vs_{reference.name}", ["task", *variant.schedules], rows,
+                                      f"Metric {label}, ours · {reference.name.replace('_', ' ')} (mean ± std); "
+                                      f"{counted}{unmarked}", [header, *csv_rows]))
+    return sections
+
+
+def headline_table(variants: list[Variant], out: Path) -> str:
+    """Metric II beside the first reference: every task of the default variant, then each task as the study ran."""
+    rows = [[env_id + ("" if variant.suffix == "" else " (as the study ran)"),
+             *(beside(variant, "II", variant.references[0], env_id, s)[0] for s in variants[0].schedules)]
+            for variant in variants for env_id in variant.envs]
+    return write_markdown(out / "headline.md", ["task", *variants[0].schedules], rows,
+                          f"Metric II, ours · {variants[0].references[0].name.replace('_', ' ')} (mean ± std): time "
+                          f"limits bootstrapped, and as the study ran where it was run")
+
+
+def best_count_table(variant: Variant) -> list[str]:
+    """Per strategy, the number of tasks where its mean was the highest (ties count for each tied strategy)."""
+    counts = {label: dict.fromkeys(variant.schedules, 0) for label in variant.cells}
+    for (label, cells), env_id in itertools.product(variant.cells.items(), variant.envs):
+        means = {s: cells[(env_id, s)].mean() for s in variant.schedules if (env_id, s) in cells}
+        for schedule, mean in means.items():
+            counts[label][schedule] += bool(np.isclose(mean, max(means.values())))
+    rows = [[schedule, *(str(counts[label][schedule]) for label in variant.cells)] for schedule in variant.schedules]
+    return [variant.write("best_counts", ["strategy", "Metric I", "Metric II"], rows,
+                          "Tasks in which each strategy had the best mean")]
+
+
+def welch_table(variant: Variant) -> list[str]:
+    rows = []
+    cells = variant.cells["II"]
+    for env_id, schedule in itertools.product(variant.envs, variant.schedules):
+        values, baseline = cells.get((env_id, schedule)), cells.get((env_id, BASELINE))
+        if schedule == BASELINE or values is None or baseline is None:
+            continue
+        difference = f"{values.mean() - baseline.mean():.1f}"
+        if min(len(values), len(baseline)) < MIN_SEEDS:
+            rows.append([env_id, schedule, difference, "—", "—", f"needs {MIN_SEEDS} seeds or more on each side"])
+            continue
+        low, high = welch_interval(values, baseline)
+        verdict = "better" if low > 0 else "worse" if high < 0 else "no clear difference"
+        rows.append([env_id, schedule, difference, f"{low:.1f}", f"{high:.1f}", verdict])
+    return [variant.write("welch_ci", ["task", "strategy", "difference", "CI low", "CI high", "reading"], rows,
+                          f"Metric II minus {BASELINE}'s: 95% Welch t confidence interval over seeds")]
+
+
+def improvement_tables(variant: Variant) -> list[str]:
+    """P(improves on constant) over the tasks with the most seeds, and over each task group's share of them."""
+    tasks = [env_id for env_id in variant.envs if variant.most_seeds >= MIN_SEEDS
+             and all(len(variant.cells["II"].get((env_id, s), ())) == variant.most_seeds for s in variant.schedules)]
+    if not tasks or BASELINE not in variant.schedules or len(variant.schedules) < 2:
+        return []
+    sets = {"": tasks, **{f"_{group}": [env_id for env_id in tasks if env_id in members]
+                          for group, members in TASK_GROUPS.items()}}
+    sections = []
+    for name, subset in sets.items():
+        if not subset or (name and subset == tasks):
+            continue
+        estimates = probability_of_improvement(variant.cells["II"], subset, variant.schedules)
+        rows = [[schedule, f"{point:.2f}", f"{low:.2f}", f"{high:.2f}"] for schedule, (point, low, high)
+                in estimates.items()]
+        sections.append(variant.write(f"improvement{name}", ["strategy", "P(improves on constant)", "CI low",
+                                                             "CI high"], rows,
+                                      f"Probability that a run of the strategy has a higher Metric II than a run of "
+                                      f"{BASELINE} on the same task (rliable), mean over {', '.join(subset)}, with "
+                                      f"95% stratified bootstrap CIs"))
+        improvement_figure(variant.out / f"improvement{name}{variant.suffix}.png", estimates, subset, variant.title)
+    return sections
+
+
+def compute_table(variant: Variant) -> list[str]:
+    rows = []
+    for env_id in variant.envs:
+        runs = [run for run in variant.runs if run.env_id == env_id]
+        seconds = np.array([run.train_seconds for run in runs])
+        timed = not np.isnan(seconds).any()  # summary.json's time: all of them, or the totals would mislead
+        rate = sum(run.total_timesteps for run in runs) / seconds.sum() if timed else float("nan")
+        rows.append([env_id, str(len(runs)), f"{seconds.sum() / 3600:.2f}" if timed else "—",
+                     f"{seconds.mean() / 60:.1f}" if timed else "—", f"{rate:,.0f}" if timed else "—",
+                     *(tally(facts) for facts in zip(*map(how_made, runs), strict=True))])
+    return [variant.write("compute", ["task", "runs", "core-hours", "minutes per run", "steps/s", "CPU", "compiled"],
+                          rows, "Training time (one core per run, summed over resumes; evaluation not included), "
+                          "the CPU it ran on and whether the loss was compiled (--compile), run by run")]
+
+
+TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, best_count_table, welch_table,
+                                                      improvement_tables, compute_table)
+
+
+# ---- Figures ---------------------------------------------------------------------------------------------------------
+
+
+def save_figure(figure, path: Path) -> Path:
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
 
 
 def curve(run: Run, grid: np.ndarray, smooth: int) -> np.ndarray:
@@ -425,21 +480,23 @@ def seed_count(count: int) -> str:
     return f"{count} seed{'s' if count > 1 else ''}"
 
 
+def strategy_colors() -> dict[str, str]:
+    """One color per registered strategy, the same in every figure."""
+    return dict(zip(SCHEDULES, itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])))
+
+
 def learning_curves(runs: list[Run], group: str, schedules: list[str], path: Path, smooth: int, title: str) -> Path:
     envs = TASK_GROUPS[group]
-    figure, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4.2), squeeze=False)
-    axes = axes[0]
-    colors = dict(zip(SCHEDULES, plt.rcParams["axes.prop_cycle"].by_key()["color"], strict=False))
+    figure, (axes,) = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4.2), squeeze=False)
+    colors = strategy_colors()
     for ax, env_id in zip(axes, envs, strict=True):
         env_runs = [run for run in runs if run.env_id == env_id]
-        ax.set_title(env_id)
-        ax.set_xlabel("environment steps")
+        ax.set(title=env_id, xlabel="environment steps")
         ax.xaxis.set_major_formatter(FuncFormatter(steps_label))
         ax.xaxis.set_major_locator(plt.MaxNLocator(5))
         if not env_runs:
             ax.text(0.5, 0.5, "no finished runs", ha="center", va="center", transform=ax.transAxes)
-            ax.set_xticks([])
-            ax.set_yticks([])
+            ax.set(xticks=[], yticks=[])
             continue
         grid = np.linspace(0, max(run.total_timesteps for run in env_runs), 200)
         for schedule in schedules:
@@ -451,62 +508,67 @@ def learning_curves(runs: list[Run], group: str, schedules: list[str], path: Pat
                 warnings.simplefilter("ignore", RuntimeWarning)
                 mean = np.nanmean(curves, axis=0)
                 std = np.nanstd(curves, axis=0, ddof=1) if len(curves) > 1 else np.zeros_like(mean)
-            sem = std / np.sqrt(np.maximum(valid, 1))
-            color = colors.get(schedule)
+            sem, color = std / np.sqrt(np.maximum(valid, 1)), colors.get(schedule)
             ax.plot(grid, mean, color=color, label=f"{schedule} ({seed_count(len(curves))})")
             ax.fill_between(grid, mean - std, mean + std, color=color, alpha=0.12, linewidth=0)
             ax.fill_between(grid, mean - sem, mean + sem, color=color, alpha=0.35, linewidth=0)
         ax.legend(fontsize=8)
     axes[0].set_ylabel(f"episode return (mean of last {smooth})")
     figure.suptitle(f"Learning curves, {title}: mean over seeds, light band ± std, dark band ± standard error")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
-def schedule_figure(path: Path, runs: list[Run], title: str, clip_init: float = 0.2) -> Path:
-    """ε against t/T: the four fixed strategies with their defaults, and the ε that the movavg runs used, per task
-    (the mean over seeds of their logged ε, with a band ± std), since movavg's path depends on the policy's changes."""
+def follows_the_run(schedule: str) -> bool:
+    """Whether a strategy's ε depends on what the run does (it overrides `observe`, as movavg does), so that only
+    its runs' logs can show it."""
+    return SCHEDULES[schedule].observe is not ClipSchedule.observe
+
+
+def schedule_figure(path: Path, runs: list[Run], title: str) -> Path:
+    """ε against t/T, one panel per ε0 of the runs: every registered strategy with its default parameters, and for a
+    strategy whose ε follows the run, the ε that its runs used, per task (mean over seeds, a band ± std)."""
     from ppo_clip import Args  # the strategies' default parameters
 
     fractions = np.linspace(0, 1, 401)
-    figure, ax = plt.subplots(figsize=(7.5, 4.5))
-    for name in ("constant", "linear", "exponential", "zshape"):
-        schedule = make_clip_schedule(Args(clip_schedule=name, clip_init=clip_init))
-        ax.plot(fractions, [schedule.value(int(f * 1_000_000), 1_000_000) for f in fractions], label=name,
-                linewidth=2)
-    used = used_clip_ranges(runs, fractions)
-    for env_id, seeds in used.items():
-        mean = seeds.mean(axis=0)
-        line, = ax.plot(fractions, mean, linestyle="--", linewidth=1,
-                        label=f"movavg, {env_id} ({seed_count(len(seeds))})")
-        if len(seeds) > 1:
-            std = seeds.std(axis=0, ddof=1)
-            ax.fill_between(fractions, mean - std, mean + std, color=line.get_color(), alpha=0.15, linewidth=0)
-    if not used:
-        movavg = make_clip_schedule(Args(clip_schedule="movavg", clip_init=clip_init))
-        ax.fill_between(fractions, movavg.lower, movavg.upper, color="grey", alpha=0.2,
-                        label=f"movavg: mean of recent |r − 1|, kept in [{movavg.lower}, {movavg.upper}]")
-    ax.set_xlabel("training progress t / T")
-    ax.set_ylabel("clipping range ε")
-    ax.set_title(f"Clipping-range strategies (ε0 = {clip_init}; movavg: the ε its runs used)\n{title}", fontsize=9)
-    ax.legend(fontsize=7, loc="upper right")
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    clip_inits = sorted({run.clip_init for run in runs})
+    figure, axes = plt.subplots(1, len(clip_inits), figsize=(7.5 * len(clip_inits), 4.5), squeeze=False)
+    colors = strategy_colors()
+    for ax, clip_init in zip(axes[0], clip_inits, strict=True):
+        for name in SCHEDULES:
+            if follows_the_run(name):
+                continue
+            schedule = make_clip_schedule(Args(clip_schedule=name, clip_init=clip_init))
+            ax.plot(fractions, [schedule.value(int(f * 1_000_000), 1_000_000) for f in fractions], label=name,
+                    linewidth=2, color=colors[name])
+        for (name, env_id), seeds in used_clip_ranges([run for run in runs if run.clip_init == clip_init],
+                                                      fractions).items():
+            mean = seeds.mean(axis=0)
+            line, = ax.plot(fractions, mean, linestyle="--", linewidth=1,
+                            label=f"{name}, {env_id} ({seed_count(len(seeds))})")
+            if len(seeds) > 1:
+                std = seeds.std(axis=0, ddof=1)
+                ax.fill_between(fractions, mean - std, mean + std, color=line.get_color(), alpha=0.15, linewidth=0)
+        tasks = ", ".join(ordered({run.env_id for run in runs if run.clip_init == clip_init}, study_tasks()))
+        ax.set_title(f"ε0 = {clip_init:g}: {tasks}", fontsize=8)
+        ax.set(xlabel="training progress t / T", ylabel="clipping range ε")
+        ax.legend(fontsize=7, loc="upper right")
+    figure.suptitle(f"Clipping-range strategies (dashed: the ε that the runs of a strategy that follows the run "
+                    f"used); {title}", fontsize=9)
+    return save_figure(figure, path)
 
 
-def used_clip_ranges(runs: list[Run], fractions: np.ndarray) -> dict[str, np.ndarray]:
-    """Per task, the ε that each movavg run used (updates.csv) at the progress values t/T in `fractions`:
-    an array (seeds, fractions), interpolated between updates and held before the first."""
-    movavg_runs = [run for run in runs if run.schedule == "movavg" and len(run.clip_ranges)]
+def used_clip_ranges(runs: list[Run], fractions: np.ndarray) -> dict[tuple[str, str], np.ndarray]:
+    """Per (strategy, task) of a strategy whose ε follows the run, the ε that each run used (updates.csv) at the
+    progress values t/T in `fractions`: an array (seeds, fractions), interpolated between updates and held before
+    the first."""
+    logged = [run for run in runs if follows_the_run(run.schedule) and len(run.clip_ranges)]
+    schedules, envs = ordered({run.schedule for run in logged}, SCHEDULES), ordered({run.env_id for run in logged},
+                                                                                    study_tasks())
     used = {}
-    for env_id in ordered({run.env_id for run in movavg_runs}, study_tasks()):
-        used[env_id] = np.array([np.interp(fractions, run.clip_steps / run.total_timesteps, run.clip_ranges)
-                                 for run in sorted(movavg_runs, key=lambda run: run.seed) if run.env_id == env_id])
-    return used
+    for run in sorted(logged, key=lambda run: (schedules.index(run.schedule), envs.index(run.env_id), run.seed)):
+        used.setdefault((run.schedule, run.env_id), []).append(
+            np.interp(fractions, run.clip_steps / run.total_timesteps, run.clip_ranges))
+    return {key: np.array(seeds) for key, seeds in used.items()}
 
 
 def improvement_figure(path: Path, estimates: dict, tasks: list[str], title: str) -> Path:
@@ -518,13 +580,9 @@ def improvement_figure(path: Path, estimates: dict, tasks: list[str], title: str
     ax.errorbar(points, range(len(names)), xerr=[points - lows, highs - points], fmt="o", capsize=4)
     ax.axvline(0.5, color="grey", linestyle=":")
     ax.set_yticks(range(len(names)), names)
-    ax.set_xlim(0, 1)
-    ax.set_xlabel(f"P(strategy > {BASELINE}), 95% stratified bootstrap CI")
+    ax.set(xlim=(0, 1), xlabel=f"P(strategy > {BASELINE}), 95% stratified bootstrap CI")
     ax.set_title(f"Over {', '.join(tasks)}; {title}", fontsize=8)
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return save_figure(figure, path)
 
 
 def objective_figure(out: Path, clip_init: float = 0.2, fractions=(0.0, 0.5, 0.9)) -> Path:
@@ -543,16 +601,11 @@ def objective_figure(out: Path, clip_init: float = 0.2, fractions=(0.0, 0.5, 0.9
             ax.plot(ratio, objective, label=f"t/T = {fraction:g}: ε = {clip_range:.2f}")
         ax.plot(ratio, ratio * advantage, color="grey", linestyle=":", label="unclipped r·Â")
         ax.axvline(1.0, color="black", linewidth=0.5)
-        ax.set_xlabel("probability ratio r")
-        ax.set_title(f"Â {'>' if advantage > 0 else '<'} 0")
+        ax.set(xlabel="probability ratio r", title=f"Â {'>' if advantage > 0 else '<'} 0")
         ax.legend(fontsize=8)
     axes[0].set_ylabel("clipped objective")
     figure.suptitle("PPO-Clip objective with the linear strategy's ε_t")
-    figure.tight_layout()
-    path = out / "clipped_objective.png"
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return save_figure(figure, out / "clipped_objective.png")
 
 
 README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:\|.*\n)*")
@@ -580,26 +633,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--reference", type=Path, action="append", default=[],
                         help="a reference table (references/*.tsv) to set beside ours in the Metric I and II "
                              "tables, with the agreement of each cell; may be given more than once")
-    parser.add_argument("--readme", type=Path, help="a Markdown file whose <!-- results/report/NAME.md --> tables "
-                        "are replaced by the ones just written (the README's Results section)")
+    parser.add_argument("--readme", type=Path, action="append", default=[], help="a Markdown file whose <!-- "
+                        "results/report/NAME.md --> tables are replaced by the ones just written; may be repeated")
     args = parser.parse_args(argv)
     try:
         if not args.runs_dir.is_dir():
             raise ReportError(f"RUNS_DIR {args.runs_dir} is not a directory")
-        if args.readme is not None and not args.readme.is_file():
-            raise ReportError(f"--readme {args.readme}: no such file")
+        for readme in args.readme:
+            if not readme.is_file():
+                raise ReportError(f"--readme {readme}: no such file")
         if args.smooth < 1:
             raise ReportError(f"--smooth must be >= 1, got {args.smooth}")
         references = [read_reference(path) for path in args.reference]
         if len({reference.name for reference in references}) < len(references):
             raise ReportError("--reference: two files name the same reference")
-        runs, problems = load_runs(args.runs_dir)
-        for reference, path in zip(references, args.reference, strict=True):
-            check_reference(reference, path, ordered({run.env_id for run in runs}, study_tasks()),
-                            ordered({run.schedule for run in runs}, SCHEDULES))
     except ReportError as error:
         print(f"report.py: error: {error}", file=sys.stderr)
         return 2
+    runs, problems = load_runs(args.runs_dir)
     for problem in problems:
         print(problem)
     if not runs:
@@ -608,32 +659,36 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or args.runs_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
 
-    sections = []
-    for variant, (suffix, title) in VARIANTS.items():
-        variant_runs = [run for run in runs if run.truncation_bootstrap == variant]
+    sections, variants = [], []
+    for flag, (suffix, title) in VARIANTS.items():
+        variant_runs = [run for run in runs if run.truncation_bootstrap == flag]
         if not variant_runs:
             continue
-        envs = ordered({run.env_id for run in variant_runs}, study_tasks())
-        schedules = ordered({run.schedule for run in variant_runs}, SCHEDULES)
+        variants.append(variant := Variant(variant_runs, ordered({run.env_id for run in variant_runs}, study_tasks()),
+                                           ordered({run.schedule for run in variant_runs}, SCHEDULES), out, suffix,
+                                           title, references))
         sections.append(f"## {title[0].upper()}{title[1:]}")
-        sections += tables(variant_runs, envs, schedules, out, suffix, title, references)
-        for group, group_envs in TASK_GROUPS.items():
-            if any(run.env_id in group_envs for run in variant_runs):
-                learning_curves(variant_runs, group, schedules, out / f"curves_{group}{suffix}.png", args.smooth,
-                                title)
+        for table in TABLES:
+            sections += table(variant)
+        for group, members in TASK_GROUPS.items():
+            if any(run.env_id in members for run in variant_runs):
+                learning_curves(variant_runs, group, variant.schedules, out / f"curves_{group}{suffix}.png",
+                                args.smooth, title)
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
+    if references and variants[0].suffix == "":
+        sections.insert(0, headline_table(variants, out))
     objective_figure(out)
     problem_section = "\n".join(["### Missing or incomplete runs", "", *(f"- {p}" for p in problems or ["none"])])
     (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}",
                                                 f"{len(runs)} finished runs.", *sections, problem_section]) + "\n")
     print(f"report of {len(runs)} finished runs written to {out}"
           + (f"; {len(problems)} missing or incomplete (listed above and in report.md)" if problems else ""))
-    if args.readme is not None:
-        try:
-            print(f"{update_readme(args.readme, out)} tables of {args.readme} updated")
-        except ReportError as error:
-            print(f"report.py: error: {error}", file=sys.stderr)
-            return 2
+    try:
+        for readme in args.readme:
+            print(f"{update_readme(readme, out)} tables of {readme} updated")
+    except ReportError as error:
+        print(f"report.py: error: {error}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -1,9 +1,12 @@
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,7 +55,52 @@ def resolve(*argv):
     return runs.saved_settings(runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(argv)))
 
 
+@pytest.fixture
+def figures(monkeypatch):
+    """What report.py's figures show, by file name: each axes' title, legend labels and y tick labels."""
+    import report
+
+    shown, save = {}, report.save_figure
+
+    def record(figure, path):
+        shown[path.name] = [{"title": ax.get_title(), "y": [label.get_text() for label in ax.get_yticklabels()],
+                             "legend": [text.get_text() for text in ax.get_legend().get_texts()]
+                             if ax.get_legend() else []} for ax in figure.axes]
+        return save(figure, path)
+
+    monkeypatch.setattr(report, "save_figure", record)
+    return shown
+
+
 def python(*args, **kwargs):
     """ppo_clip.py in a subprocess (for signals and exit codes), from the repository root."""
     return subprocess.run([sys.executable, str(ROOT / "ppo_clip.py"), *map(str, args)], cwd=ROOT,
                           capture_output=True, text=True, **kwargs)
+
+
+def make_run(root, env_id, schedule, seed, returns, finished=True, total=10_000, truncation_bootstrap=True,
+             clip_ranges=(0.2, 0.15, 0.1, 0.12), summary=False, config=None):
+    """A run directory as ppo_clip.py writes it, for report.py; `summary`: finished as in results/ (summary.json, no
+    checkpoint); `config`: more settings for config.json."""
+    from runs import CHECKPOINT_FORMAT, NO_BOOTSTRAP_SUFFIX
+
+    run_dir = root / f"{env_id}__{schedule}__{seed}{'' if truncation_bootstrap else NO_BOOTSTRAP_SUFFIX}"
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps(
+        {"env_id": env_id, "clip_schedule": schedule, "seed": seed, "total_timesteps": total,
+         "truncation_bootstrap": truncation_bootstrap, **(config or {})}))
+    with open(run_dir / "episodes.csv", "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["global_step", "return", "length"])
+        steps = np.linspace(total / len(returns), total, len(returns)).astype(int)
+        writer.writerows([step, ret, 10] for step, ret in zip(steps, returns, strict=True))
+    with open(run_dir / "updates.csv", "w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["global_step", "clip_range"])
+        steps = np.linspace(total / len(clip_ranges), total, len(clip_ranges)).astype(int)
+        writer.writerows(zip(steps, clip_ranges, strict=True))
+    if summary:
+        (run_dir / "summary.json").write_text(json.dumps({"finished": True, "train_seconds": 90.0}))
+    else:
+        torch.save({"format": CHECKPOINT_FORMAT, "finished": finished}, run_dir / "checkpoint.pt")
+    return run_dir

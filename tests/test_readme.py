@@ -1,5 +1,6 @@
 """The README's worked examples of "Changing the method" do what the README says they do."""
 
+import itertools
 import re
 import subprocess
 from pathlib import Path
@@ -10,7 +11,7 @@ import envs
 import ppo_clip
 import report
 import schedules
-from conftest import ROOT, TINY, resolve
+from conftest import ROOT, TINY, make_run, resolve
 
 
 def example(name: str) -> str:
@@ -39,6 +40,24 @@ def test_a_new_strategy(registries, tmp_path, cli):
     code, _, err = cli(*TINY, "--clip-schedule", "cosine", "--run-dir", tmp_path / "run")
     assert code == 0, err
     assert resolve("--clip-schedule", "cosine")["clip_end"] == 0.0
+
+
+def test_a_new_strategy_appears_in_every_table_and_figure(registries, tmp_path, figures):
+    exec(example("strategy"), {})
+    for schedule, seed in itertools.product(("constant", "linear", "cosine"), (1, 2, 3)):
+        make_run(tmp_path / "runs", "CartPole-v1", schedule, seed, [100.0 + seed + (schedule == "cosine")] * 100,
+                 summary=True)
+    out = tmp_path / "report"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out), "--reference",
+                        str(ROOT / "references" / "article_tables.tsv")]) == 0  # the README's command
+    for name in ("metric_I", "metric_II", "best_counts", "welch_ci", "improvement"):
+        assert "cosine" in (out / f"{name}.md").read_text(), name
+    header, row = (out / "metric_II_vs_article.md").read_text().splitlines()[2::2]
+    assert header == "| task | constant | linear | cosine |"
+    assert row.endswith("| 103.0 ± 1.0 · — |")  # the article has no cosine cell
+    assert "cosine (3 seeds)" in figures["curves_classic.png"][0]["legend"]
+    assert "cosine" in figures["schedules.png"][0]["legend"]
+    assert "cosine" in figures["improvement.png"][0]["y"]
 
 
 def test_a_new_task(registries, tmp_path, cli):

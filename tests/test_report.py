@@ -1,17 +1,18 @@
 """report.py on synthetic run directories whose returns are known."""
 
 import csv
+import itertools
 import json
 import subprocess
 import sys
 
 import numpy as np
 import pytest
-import torch
+from scipy import stats
 
 import report
-from conftest import ROOT
-from runs import CHECKPOINT_FORMAT, NO_BOOTSTRAP_SUFFIX
+from conftest import ROOT, make_run
+from runs import NO_BOOTSTRAP_SUFFIX
 
 SEEDS = (1, 2, 3, 4, 5)
 # Metric II per seed is exactly LEVEL + offset; the offsets have mean 0, std 1.58 (ddof 1).
@@ -21,31 +22,6 @@ LEVELS = {
     ("HopperBulletEnv-v0", "constant"): 50.0, ("HopperBulletEnv-v0", "linear"): 40.0,
     ("HopperBulletEnv-v0", "zshape"): 80.0,
 }
-
-
-def make_run(root, env_id, schedule, seed, returns, finished=True, total=10_000, truncation_bootstrap=True,
-             clip_ranges=(0.2, 0.15, 0.1, 0.12), summary=False):
-    """A run directory as ppo_clip.py writes it; `summary`: finished as in results/ (summary.json, no checkpoint)."""
-    run_dir = root / f"{env_id}__{schedule}__{seed}{'' if truncation_bootstrap else NO_BOOTSTRAP_SUFFIX}"
-    run_dir.mkdir(parents=True)
-    (run_dir / "config.json").write_text(json.dumps(
-        {"env_id": env_id, "clip_schedule": schedule, "seed": seed, "total_timesteps": total,
-         "truncation_bootstrap": truncation_bootstrap}))
-    with open(run_dir / "episodes.csv", "w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["global_step", "return", "length"])
-        steps = np.linspace(total / len(returns), total, len(returns)).astype(int)
-        writer.writerows([step, ret, 10] for step, ret in zip(steps, returns, strict=True))
-    with open(run_dir / "updates.csv", "w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["global_step", "clip_range"])
-        steps = np.linspace(total / len(clip_ranges), total, len(clip_ranges)).astype(int)
-        writer.writerows(zip(steps, clip_ranges, strict=True))
-    if summary:
-        (run_dir / "summary.json").write_text(json.dumps({"finished": True, "train_seconds": 90.0}))
-    else:
-        torch.save({"format": CHECKPOINT_FORMAT, "finished": finished}, run_dir / "checkpoint.pt")
-    return run_dir
 
 
 def synthetic_returns(level, offset):
@@ -109,24 +85,32 @@ def test_best_counts(report_dir):
     assert counts == {"constant": ["0", "0"], "linear": ["1", "1"], "zshape": ["1", "1"]}
 
 
-def test_bootstrap_ci_contains_the_true_difference(report_dir):
+def test_welch_ci_contains_the_true_difference(report_dir):
     _, out = report_dir
-    rows = {(row[0], row[1]): row[2:] for row in read_csv(out / "bootstrap_ci.csv")[1:]}
+    rows = {(row[0], row[1]): row[2:] for row in read_csv(out / "welch_ci.csv")[1:]}
     difference, low, high, reading = rows[("CartPole-v1", "linear")]
-    assert float(difference) == 20.0 and float(low) < 20.0 < float(high) and reading == "better"
+    # 5 seeds each side, both std 1.58: 20 ± t(0.975, 8) · 1.58 · sqrt(2/5) = 20 ± 2.31
+    assert float(difference) == 20.0 and (float(low), float(high)) == (17.7, 22.3) and reading == "better"
     difference, low, high, reading = rows[("CartPole-v1", "zshape")]
     assert float(low) < 0.0 < float(high) and reading == "no clear difference"
     assert rows[("HopperBulletEnv-v0", "zshape")][3] == "better"
     assert ("CartPole-v1", "constant") not in rows
+    # two seeds a side (the study's variant): no interval
+    rows = read_csv(out / f"welch_ci{NO_BOOTSTRAP_SUFFIX}.csv")
+    assert rows[1] == ["CartPole-v1", "linear", "20.0", "—", "—", "needs 3 seeds or more on each side"]
 
 
-def test_bootstrap_interval_width_is_plausible():
-    rng = np.random.default_rng(3)
-    x, y = rng.normal(10, 1, 30), rng.normal(0, 1, 30)
-    low, high = report.bootstrap_difference(x, y)
-    standard_error = np.sqrt(x.var(ddof=1) / 30 + y.var(ddof=1) / 30)
-    assert low < x.mean() - y.mean() < high
-    assert (high - low) == pytest.approx(2 * 1.96 * standard_error, rel=0.2)
+def test_welch_interval_is_scipys_welch_t_interval():
+    x, y = np.array([3.0, 5.0, 4.0, 8.0]), np.array([1.0, 2.0, 1.5, 0.5, 2.5])
+    # Welch by hand: standard error from each side's variance, Welch–Satterthwaite degrees of freedom
+    vx, vy = x.var(ddof=1) / 4, y.var(ddof=1) / 5
+    dof = (vx + vy) ** 2 / (vx ** 2 / 3 + vy ** 2 / 4)
+    half = stats.t.ppf(0.975, dof) * np.sqrt(vx + vy)
+    low, high = report.welch_interval(x, y)
+    assert (low, high) == pytest.approx((x.mean() - y.mean() - half, x.mean() - y.mean() + half), rel=1e-12)
+    interval = stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
+    assert (low, high) == (interval.low, interval.high)
+    assert report.welch_interval(np.full(5, 500.0), np.full(5, 490.0)) == (10.0, 10.0)  # no spread on either side
 
 
 def test_missing_and_incomplete_runs_are_named(report_dir, capsys):
@@ -136,13 +120,32 @@ def test_missing_and_incomplete_runs_are_named(report_dir, capsys):
     assert "incomplete (interrupted)" in text and "HopperBulletEnv-v0__linear__3" in text
 
 
-def test_every_figure_is_written(report_dir):
-    _, out = report_dir
-    for name in ("curves_classic", "curves_pybullet", "schedules", "clipped_objective", "improvement",
-                 f"curves_classic{NO_BOOTSTRAP_SUFFIX}", f"schedules{NO_BOOTSTRAP_SUFFIX}"):
-        data = (out / f"{name}.png").read_bytes()
-        assert data.startswith(b"\x89PNG") and len(data) > 10_000
-    assert not (out / "curves_box2d.png").exists()  # no Box2D runs
+def test_every_figure_is_written(tmp_path, figures):
+    for env_id, schedule, seed in itertools.product(("CartPole-v1", "Acrobot-v1", "HopperBulletEnv-v0"),
+                                                    ("constant", "linear", "movavg"), (1, 2, 3)):
+        make_run(tmp_path, env_id, schedule, seed, synthetic_returns(10.0, seed), summary=True,
+                 config={"clip_init": 0.4 if "Bullet" in env_id else 0.2})
+    make_run(tmp_path, "CartPole-v1", "constant", 1, [1.0] * 5, truncation_bootstrap=False)
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    assert sorted(figures) == sorted([
+        "curves_classic.png", "curves_pybullet.png", "schedules.png", "improvement.png", "improvement_classic.png",
+        "improvement_pybullet.png", "clipped_objective.png", f"curves_classic{NO_BOOTSTRAP_SUFFIX}.png",
+        f"schedules{NO_BOOTSTRAP_SUFFIX}.png"])
+    for name in figures:
+        assert (tmp_path / "out" / name).read_bytes().startswith(b"\x89PNG")
+    classic = figures["curves_classic.png"]
+    assert [ax["title"] for ax in classic] == ["CartPole-v1", "Pendulum-v1", "Acrobot-v1"]
+    assert classic[0]["legend"] == ["constant (3 seeds)", "linear (3 seeds)", "movavg (3 seeds)"]
+    assert classic[1]["legend"] == []  # no Pendulum runs
+    # one panel per ε0; the fixed strategies from their class, movavg as its runs' logged ε, per task
+    left, right = figures["schedules.png"]
+    assert left["title"] == "ε0 = 0.2: CartPole-v1, Acrobot-v1" and right["title"] == "ε0 = 0.4: HopperBulletEnv-v0"
+    assert left["legend"] == ["constant", "linear", "exponential", "zshape", "movavg, CartPole-v1 (3 seeds)",
+                              "movavg, Acrobot-v1 (3 seeds)"]
+    assert figures["improvement.png"][0]["y"] == ["linear", "movavg"]
+    assert "CartPole-v1, Acrobot-v1, HopperBulletEnv-v0" in figures["improvement.png"][0]["title"]
+    assert figures["schedules__no-truncation-bootstrap.png"][0]["legend"][-1] == "zshape"  # no movavg run there
+    assert not (tmp_path / "out" / "curves_box2d.png").exists()  # no Box2D runs
 
 
 def test_learning_curve_points():
@@ -175,13 +178,36 @@ def test_reference_beside_ours_with_agreement(report_dir):
     assert rows[("HopperBulletEnv-v0", "zshape")][-1] == "≈"
     markdown = (out / "metric_II_vs_test.md").read_text()
     assert "| CartPole-v1 | 100.0 ± 1.6 · 100.5 ± 1.0 ≈ | 120.0 ± 1.6 · 100.0 ± 1.0 ↑ |" in markdown
-    assert "metric_II_vs_test.md" not in {p.name for p in out.glob(f"*{NO_BOOTSTRAP_SUFFIX}*")}
+    # the study's variant has two seeds a cell: their n, and no mark
+    rows = read_csv(out / f"metric_II_vs_test{NO_BOOTSTRAP_SUFFIX}.csv")[1:]
+    assert [(row[4], row[-1]) for row in rows] == [("2", ""), ("2", "")]
+    markdown = (out / f"metric_II_vs_test{NO_BOOTSTRAP_SUFFIX}.md").read_text()
+    assert "| CartPole-v1 | 11.5 ± 0.7 (n=2) · 100.5 ± 1.0 | 31.5 ± 0.7 (n=2) · 100.0 ± 1.0 |" in markdown
+    assert "2 without a mark (too few seeds)" in markdown
+
+
+def test_headline_table(report_dir):
+    _, out = report_dir
+    lines = (out / "headline.md").read_text().splitlines()
+    assert lines[0] == ("### Metric II, ours · test (mean ± std): time limits bootstrapped, and as the study ran "
+                        "where it was run")
+    assert lines[2] == "| task | constant | linear | zshape |"
+    assert lines[4] == ("| CartPole-v1 | 100.0 ± 1.6 · 100.5 ± 1.0 ≈ | 120.0 ± 1.6 · 100.0 ± 1.0 ↑ | "
+                        "100.0 ± 1.6 · 103.0 ± 10.0 ↓ |")
+    assert lines[6] == ("| CartPole-v1 (as the study ran) | 11.5 ± 0.7 (n=2) · 100.5 ± 1.0 | 31.5 ± 0.7 (n=2) · "
+                        "100.0 ± 1.0 | — |")
+    text = (out / "report.md").read_text()
+    assert "32 finished runs.\n\n" + "\n".join(lines) + "\n\n## Time limits bootstrapped" in text  # first
 
 
 @pytest.mark.parametrize("values, reference, mark", [
-    ([100.0], (100.0, 1.0, 5, "seeds"), "≈"),  # one seed: within 2 of the reference's stds
-    ([97.0], (100.0, 1.0, 5, "seeds"), "↓"),
-    ([97.0], (100.0, 50.0, 1, "episodes"), "?"),  # one seed against an episode spread: nothing to tell it with
+    ([100.0], (100.0, 1.0, 5, "seeds"), "(≈)"),  # one seed: within 2 of the reference's stds, the weak check
+    ([97.0], (100.0, 1.0, 5, "seeds"), "(↓)"),
+    ([103.0], (100.0, 1.0, 5, "seeds"), "(↑)"),
+    ([97.0], (100.0, 50.0, 1, "episodes"), ""),  # one seed against an episode spread: nothing to tell it with
+    ([90.0, 91.0], (100.0, 1.0, 5, "seeds"), ""),  # two seeds: no mark, however far
+    ([90.0, 91.0], (100.0, 1.0, 1, "episodes"), ""),
+    ([90.0, 91.0, 90.5], (100.0, 1.0, 5, "seeds"), "↓"),
     ([500.0] * 5, (500.0, 0.0, 5, "seeds"), "≈"),
     ([500.0] * 5, (499.9, 0.4, 5, "seeds"), "≈"),
     ([500.0] * 5, (423.4, 1.0, 5, "seeds"), "↑"),
@@ -195,7 +221,7 @@ def test_agreement_rules(values, reference, mark):
 def test_variants_are_kept_apart(report_dir):
     _, out = report_dir
     rows = {row[0]: row[1:] for row in read_csv(out / f"metric_II{NO_BOOTSTRAP_SUFFIX}.csv")}
-    assert rows == {"task": ["constant", "linear"], "CartPole-v1": ["11.5 ± 0.7", "31.5 ± 0.7"]}
+    assert rows == {"task": ["constant", "linear"], "CartPole-v1": ["11.5 ± 0.7 (n=2)", "31.5 ± 0.7 (n=2)"]}
     assert read_csv(out / "metric_II.csv")[1][1] == "100.0 ± 1.6"  # not averaged with the study's variant
     assert (out / f"curves_classic{NO_BOOTSTRAP_SUFFIX}.png").exists()
     assert not (out / f"curves_pybullet{NO_BOOTSTRAP_SUFFIX}.png").exists()
@@ -212,15 +238,59 @@ def test_probability_of_improvement(report_dir):
     assert "CartPole-v1" in (out / "improvement.md").read_text()
     assert "HopperBulletEnv-v0" not in (out / "improvement.md").read_text()  # 4 seeds there
     assert not (out / f"improvement{NO_BOOTSTRAP_SUFFIX}.csv").exists()  # 2 seeds: too few
+    assert not list(out.glob("improvement_*"))  # the one full task is the classic group's only one
+
+
+def test_probability_of_improvement_per_task_group(tmp_path):
+    for env_id, schedule, seed in itertools.product(("CartPole-v1", "HopperBulletEnv-v0"), ("constant", "linear"),
+                                                    (1, 2, 3)):
+        better = schedule == "linear" and env_id == "CartPole-v1"
+        make_run(tmp_path, env_id, schedule, seed, [float(seed + 10 * better)] * 5, summary=True)
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    improvement = {name: read_csv(tmp_path / "out" / f"{name}.csv")[1] for name in
+                   ("improvement", "improvement_classic", "improvement_pybullet")}
+    assert {name: row[:2] for name, row in improvement.items()} == {
+        "improvement": ["linear", "0.75"], "improvement_classic": ["linear", "1.00"],
+        "improvement_pybullet": ["linear", "0.50"]}
+    assert improvement["improvement_classic"][2:] == ["1.00", "1.00"]  # every resample: linear wins every pair
+    for _, point, low, high in improvement.values():
+        assert float(low) <= float(point) <= float(high)
+    assert "HopperBulletEnv-v0" in (tmp_path / "out" / "improvement_pybullet.md").read_text()
+    assert (tmp_path / "out" / "improvement_pybullet.png").exists()
+
+
+def test_improvement_probability_is_rliables():
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    scores, baseline = rng.integers(0, 4, (5, 3)).astype(float), rng.integers(0, 4, (5, 3)).astype(float)  # ties
+    assert report.improvement_probability(scores, baseline) == pytest.approx(
+        metrics.probability_of_improvement(scores, baseline), abs=1e-12)
 
 
 def test_compute_table(report_dir):
     _, out = report_dir
     rows = {row[0]: row[1:] for row in read_csv(out / "compute.csv")[1:]}
+    assert read_csv(out / "compute.csv")[0] == ["task", "runs", "core-hours", "minutes per run", "steps/s", "CPU",
+                                                "compiled"]
     assert rows["CartPole-v1"][0] == "15"
-    assert rows["CartPole-v1"][1:] == ["—", "—"]  # runs that finished before summary.json existed have no time
+    # runs that finished before summary.json existed have no time, and none says how it was made
+    assert rows["CartPole-v1"][1:] == ["—", "—", "—", "not recorded", "not recorded"]
     rows = {row[0]: row[1:] for row in read_csv(out / f"compute{NO_BOOTSTRAP_SUFFIX}.csv")[1:]}
-    assert rows["CartPole-v1"] == ["4", "—", "—"]
+    assert rows["CartPole-v1"] == ["4", "—", "—", "—", "not recorded", "not recorded"]
+
+
+def test_compute_table_shows_the_machine_and_compilation(tmp_path):
+    session = {"from_step": 0, "to_step": 10_000, "cpu": "CPU A", "compile": True}
+    for seed, sessions in ((1, [session]), (2, [session, {**session, "cpu": "CPU B", "compile": False}]),
+                           (3, [{"from_step": 0, "to_step": 5000, "recorded": False}, session])):
+        run_dir = make_run(tmp_path, "Acrobot-v1", "constant", seed, [1.0] * 5, summary=True)
+        (run_dir / "summary.json").write_text(json.dumps({"finished": True, "train_seconds": 100.0,
+                                                          "sessions": sessions}))
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    assert read_csv(tmp_path / "out" / "compute.csv")[1] == [
+        "Acrobot-v1", "3", "0.08", "1.7", "100", "CPU A (1); CPU A + CPU B (1); CPU A + not recorded (1)",
+        "yes (1); mixed (1); not recorded (1)"]
 
 
 def test_step_labels():
@@ -233,8 +303,6 @@ def test_step_labels():
     (REFERENCE_HEADER + "test\tII\tCartPole-v1\tx\tconstant\tmany\t1\t5\tseeds\n", ["line 2", "number"]),
     (REFERENCE_HEADER + "test\tIII\tCartPole-v1\tx\tconstant\t1\t1\t5\tseeds\n", ["line 2", "I or II"]),
     (REFERENCE_HEADER + "test\tII\tCartPole-v1\tconstant\n", ["line 2", "4 fields"]),
-    (REFERENCE.replace("HopperBulletEnv-v0", "Walker2DBulletEnv-v0"), ["task HopperBulletEnv-v0"]),
-    (REFERENCE.replace("zshape", "cosine"), ["strategy zshape", "cosine"]),
 ])
 def test_bad_reference(content, words, report_dir, tmp_path, capsys):
     root, _ = report_dir
@@ -249,10 +317,25 @@ def test_bad_reference(content, words, report_dir, tmp_path, capsys):
 def test_movavg_clip_ranges_in_the_schedule_figure(tmp_path):
     for seed, clip_ranges in ((1, (0.2, 0.1)), (2, (0.2, 0.3))):
         make_run(tmp_path, "Acrobot-v1", "movavg", seed, [1.0] * 5, clip_ranges=clip_ranges, total=100)
+    make_run(tmp_path, "Acrobot-v1", "linear", 1, [1.0] * 5, total=100)  # its ε follows from its class
     runs, _ = report.load_runs(tmp_path)
     used = report.used_clip_ranges(runs, np.array([0.5, 0.75, 1.0]))
-    assert list(used) == ["Acrobot-v1"]
-    assert np.allclose(used["Acrobot-v1"], [[0.2, 0.15, 0.1], [0.2, 0.25, 0.3]])
+    assert list(used) == [("movavg", "Acrobot-v1")]
+    assert np.allclose(used[("movavg", "Acrobot-v1")], [[0.2, 0.15, 0.1], [0.2, 0.25, 0.3]])
+    assert [report.follows_the_run(name) for name in ("constant", "linear", "exponential", "zshape", "movavg")] == [
+        False, False, False, False, True]
+
+
+def test_a_reference_without_a_cell_shows_a_dash(report_dir, tmp_path):
+    root, _ = report_dir
+    (tmp_path / "ref.tsv").write_text("".join(line for line in REFERENCE.splitlines(keepends=True)
+                                              if "zshape" not in line and "HopperBulletEnv" not in line))
+    assert report.main([str(root), "--out", str(tmp_path / "out"), "--reference", str(tmp_path / "ref.tsv")]) == 0
+    assert [row[:2] for row in read_csv(tmp_path / "out" / "metric_II_vs_test.csv")[1:]] == [
+        ["CartPole-v1", "constant"], ["CartPole-v1", "linear"]]  # the cells the reference has
+    markdown = (tmp_path / "out" / "metric_II_vs_test.md").read_text()
+    assert "| CartPole-v1 | 100.0 ± 1.6 · 100.5 ± 1.0 ≈ | 120.0 ± 1.6 · 100.0 ± 1.0 ↑ | 100.0 ± 1.6 · — |" in markdown
+    assert "| HopperBulletEnv-v0 | 50.0 ± 1.6 · — |" in markdown
 
 
 @pytest.mark.slow
