@@ -20,7 +20,9 @@ gymnasium's own vector observation wrappers refuse SAME_STEP, which is one reaso
 from __future__ import annotations
 
 import dataclasses
+import io
 import multiprocessing
+import os
 import pickle
 import signal
 from pathlib import Path
@@ -54,6 +56,11 @@ _PYBULLET = {
     "num_envs": 16,
 }
 
+# MuJoCo tasks: what the Zoo's three entries share, and the policy_kwargs of Hopper's and HalfCheetah's,
+# dict(log_std_init=-2, ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[256, 256], vf=[256, 256])).
+_MUJOCO = {"total_timesteps": 1_000_000, "normalize": True, "num_envs": 1, "num_steps": 512}
+_ZOO_MUJOCO_NETWORK = {"net_arch": (256, 256), "activation": "relu", "log_std_init": -2.0, "ortho_init": False}
+
 STUDY_SETTINGS = {
     "CartPole-v1": {
         "total_timesteps": 100_000, "num_envs": 8, "num_steps": 32, "minibatch_size": 256, "update_epochs": 20,
@@ -84,19 +91,45 @@ STUDY_SETTINGS = {
         "gamma": 0.99, "gae_lambda": 0.9, "learning_rate": 3e-5, "pixels": True, "net_arch": (),
         "use_sde": True, "sde_sample_freq": 4, "log_std_init": -2.0, "ortho_init": False, "clip_init": 0.4,
     },
+    # MuJoCo, beyond the study: the RL Zoo's tuned settings for the v4 tasks (the v5 tasks have none), every key as
+    # written in DLR-RM/rl-baselines3-zoo, hyperparams/ppo.yml (commit 208b6fd), Hopper-v4, Walker2d-v4 and
+    # HalfCheetah-v4. A key that an entry leaves out is SB3's PPO default, which is Args' (Walker2d: 64,64 tanh nets,
+    # log-std init 0, orthogonal init). The Zoo's `normalize: true` is VecNormalize with the algorithm's γ, as here.
+    "Hopper-v5": {
+        **_MUJOCO, "minibatch_size": 32, "update_epochs": 5, "gamma": 0.999, "gae_lambda": 0.99,
+        "learning_rate": 9.80828e-05, "clip_init": 0.2, "ent_coef": 0.00229519, "vf_coef": 0.835671,
+        "max_grad_norm": 0.7, **_ZOO_MUJOCO_NETWORK,
+    },
+    "Walker2d-v5": {
+        **_MUJOCO, "minibatch_size": 32, "update_epochs": 20, "gamma": 0.99, "gae_lambda": 0.95,
+        "learning_rate": 5.05041e-05, "clip_init": 0.1, "ent_coef": 0.000585045, "vf_coef": 0.871923,
+        "max_grad_norm": 1.0,
+    },
+    "HalfCheetah-v5": {
+        **_MUJOCO, "minibatch_size": 64, "update_epochs": 20, "gamma": 0.98, "gae_lambda": 0.92,
+        "learning_rate": 2.0633e-05, "clip_init": 0.1, "ent_coef": 0.000401762, "vf_coef": 0.58096,
+        "max_grad_norm": 0.8, **_ZOO_MUJOCO_NETWORK,
+    },
 }
 
-# The study's tasks by family, in the order of its tables and figures (report.py's three 3-panel figures).
+# The tasks by family, in the order of the study's tables and figures (report.py's 3-panel figures, one per group).
 TASK_GROUPS = {
     "classic": ("CartPole-v1", "Pendulum-v1", "Acrobot-v1"),
     "box2d": ("LunarLanderContinuous-v3", "BipedalWalker-v3", "CarRacing-v3"),
     "pybullet": ("HopperBulletEnv-v0", "Walker2DBulletEnv-v0", "HalfCheetahBulletEnv-v0"),
+    "mujoco": ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"),
 }
+# The groups that extend the study rather than reproduce it: tasks it did not run (it trained the PyBullet ports of the
+# three robots, as MuJoCo was not free in 2021), with settings from elsewhere. run_all.sh runs them when --envs names
+# them; the article has no numbers for them.
+EXTENSIONS = {"mujoco": "extends the study: the RL Zoo's settings for the v4 tasks, not the article's"}
 
 
-def study_tasks() -> list[str]:
-    """The study's tasks, in the order of TASK_GROUPS (run_all.sh, report.py and the tests read this list)."""
-    return [env_id for group in TASK_GROUPS.values() for env_id in group]
+def study_tasks(extensions: bool = False) -> list[str]:
+    """The study's tasks in the order of TASK_GROUPS (run_all.sh's default grid, report.py and the tests read this
+    list); with `extensions`, then those of the groups in EXTENSIONS (the tasks that run_all.sh --envs accepts)."""
+    return [env_id for name, group in TASK_GROUPS.items() if extensions or name not in EXTENSIONS for env_id in group]
+
 
 # The article's ids of tasks whose gymnasium version has moved on.
 ENV_ALIASES = {
@@ -106,10 +139,39 @@ ENV_ALIASES = {
 }
 
 
+class MissingPackage(ImportError):
+    """A task's simulator is not installed (or not importable): reported as one line naming the package."""
+
+
 def register(env_id: str) -> None:
-    """Make sure `env_id` is registered: the PyBullet ids are, once pybullet_envs_gymnasium is imported."""
+    """Make sure `env_id` can be made: the PyBullet ids are registered once pybullet_envs_gymnasium is imported; the
+    MuJoCo tasks need the mujoco package (MissingPackage if it does not import)."""
     if "Bullet" in env_id:
         import pybullet_envs_gymnasium  # noqa: F401
+    elif env_id in gym.registry and str(gym.registry[env_id].entry_point).startswith("gymnasium.envs.mujoco"):
+        import_mujoco(env_id)
+
+
+def import_mujoco(env_id: str):
+    """The mujoco module, set up for off-screen rendering and with its warnings kept out of the working directory.
+
+    --capture-video renders with OpenGL. With no display and no MUJOCO_GL given, that is OSMesa (Debian's libosmesa6;
+    EGL needs a GPU): MUJOCO_GL=osmesa, which must be set before mujoco or PyOpenGL is imported. MuJoCo appends each
+    warning (HalfCheetah's model uses the deprecated `settotalmass`) to MUJOCO_LOG.TXT in the working directory as
+    well as printing it; only the printing is kept.
+    """
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "osmesa"
+    try:
+        import mujoco
+    except (ImportError, OSError) as error:
+        reason = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise MissingPackage(f"--env-id {env_id} needs the mujoco package, which does not import ({reason}): "
+                             "pip install -r requirements.txt") from None
+    log = mujoco.MjLogConfig.get()
+    log.logto_file = False
+    log.set()
+    return mujoco
 
 
 def resolve_env_id(env_id: str) -> str:
@@ -129,6 +191,25 @@ def resolve_env_id(env_id: str) -> str:
 def task_settings(env_id: str) -> dict:
     """The study's settings for a task (none for a task outside the study)."""
     return STUDY_SETTINGS.get(env_id, {})
+
+
+def settings_table(defaults: dict) -> str:
+    """The settings of the tasks in TASK_GROUPS, group by group, as text (ppo_clip.py --help); `defaults` are Args'
+    fields, which hold where a task says nothing."""
+    columns = {"total_timesteps": "T", "num_envs": "envs", "num_steps": "steps", "minibatch_size": "batch",
+               "update_epochs": "epochs", "gamma": "gamma", "gae_lambda": "lambda", "learning_rate": "lr",
+               "lr_schedule": "lr decay", "clip_init": "clip0"}
+    width = {key: 12 if key == "learning_rate" else 9 for key in columns}  # the Zoo's rates: 9.80828e-05
+
+    def row(name, values: dict) -> str:
+        return f"    {name:<25}" + "".join(f"{values[key]:>{width[key]}{'' if isinstance(values[key], str) else 'g'}}"
+                                          for key in columns)
+
+    rows = [row("task", columns)]
+    for group, env_ids in TASK_GROUPS.items():
+        rows.append(f"  {group}" + (f" ({EXTENSIONS[group]})" if group in EXTENSIONS else "") + ":")
+        rows += [row(env_id, {**defaults, **task_settings(env_id)}) for env_id in env_ids]
+    return "\n".join(rows)
 
 
 def check_spaces(observation_space: gym.Space, action_space: gym.Space, env_id: str, pixels: bool) -> None:
@@ -369,23 +450,62 @@ def base_vector_env(envs):
 
 
 # Environments whose whole state is plain Python and numpy, so that a pickle restores them mid-episode in another
-# process. Box2D (and MuJoCo) envs use EzPickle, which pickles only the constructor arguments; a PyBullet env
-# pickles the integer id of a physics-server connection that a new process does not have.
+# process. Box2D envs use EzPickle, which pickles only the constructor arguments; a PyBullet env pickles the integer id
+# of a physics-server connection that a new process does not have. MuJoCo envs use EzPickle too, but their state is
+# MuJoCo's integration state, which EnvPickler saves beside the constructor arguments.
 PICKLABLE_ENV_MODULES = ("gymnasium.envs.classic_control.", "gymnasium.envs.toy_text.")
+
+
+def is_mujoco_env(env: gym.Env) -> bool:
+    """A gymnasium MuJoCo env (a MujocoEnv: the v4 and v5 tasks, not the mujoco-py ones of v2 and v3)."""
+    if not type(env).__module__.startswith("gymnasium.envs.mujoco."):
+        return False
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+
+    return isinstance(env, MujocoEnv)
+
+
+class EnvPickler(pickle.Pickler):
+    """A pickler that saves MuJoCo envs whole: their constructor arguments, their random generator (the reset noise),
+    and MuJoCo's integration state (mjSTATE_INTEGRATION: time, positions, velocities, actuator activations, controls,
+    applied forces and the constraint solver's warm start, all that mj_step reads), restored by restore_mujoco_env.
+    Every other object pickles as pickle would pickle it."""
+
+    def reducer_override(self, obj):
+        if not is_mujoco_env(obj):
+            return NotImplemented
+        import mujoco
+
+        physics = np.empty(mujoco.mj_stateSize(obj.model, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(obj.model, obj.data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        attributes = {name: getattr(obj, name) for name in ("spec", "_np_random", "_np_random_seed")}
+        return restore_mujoco_env, (type(obj), obj._ezpickle_args, obj._ezpickle_kwargs, attributes, physics)
+
+
+def restore_mujoco_env(env_class, args, kwargs, attributes: dict, physics: np.ndarray) -> gym.Env:
+    """A MuJoCo env pickled by EnvPickler: built anew from its arguments, then put back in the state it was saved in."""
+    mujoco = import_mujoco(attributes["spec"].id)
+    env = env_class(*args, **kwargs)
+    vars(env).update(attributes)
+    mujoco.mj_setState(env.model, env.data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+    return env
 
 
 def env_state(envs) -> bytes | None:
     """The sub-envs pickled mid-episode, or None when their state cannot be captured.
 
-    That needs a SyncVectorEnv (async sub-envs live in other processes) and envs from PICKLABLE_ENV_MODULES; a
-    resumed run of any other task starts new episodes instead of continuing the interrupted ones.
+    That needs a SyncVectorEnv (async sub-envs live in other processes) and envs from PICKLABLE_ENV_MODULES or MuJoCo
+    envs; a resumed run of any other task starts new episodes instead of continuing the interrupted ones.
     """
     vector = base_vector_env(envs)
     if not isinstance(vector, SyncVectorEnv) or not all(
-        type(env.unwrapped).__module__.startswith(PICKLABLE_ENV_MODULES) for env in vector.envs
+        type(env.unwrapped).__module__.startswith(PICKLABLE_ENV_MODULES) or is_mujoco_env(env.unwrapped)
+        for env in vector.envs
     ):
         return None
-    return pickle.dumps(vector.envs)
+    buffer = io.BytesIO()
+    EnvPickler(buffer).dump(vector.envs)
+    return buffer.getvalue()
 
 
 def obs_dtype(dtype: np.dtype) -> torch.dtype:

@@ -2,6 +2,7 @@
 # Reproduce the study: every task × strategy × seed with the study's settings, then report.py's tables and figures.
 #
 #   bash run_all.sh                                   the full grid: 9 tasks × 5 strategies × seeds 1-5 (225 runs)
+#   bash run_all.sh --envs Hopper-v5,Walker2d-v5,HalfCheetah-v5   the MuJoCo tasks that extend the study (75 runs)
 #   bash run_all.sh --envs CartPole-v1,Acrobot-v1 --schedules constant,zshape --seeds 1,2
 #   bash run_all.sh --timesteps-scale 0.01 --jobs 2   a quick look: every budget scaled by 0.01
 #   bash run_all.sh --launcher slurm --partition cpu --time 12:00:00 --wait
@@ -13,20 +14,19 @@ set -euo pipefail
 
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 
-known_lists() { # ALL_ENVS and ALL_SCHEDULES from envs.py and schedules.py, the one place that lists each
-    local lists
-    lists="$(cd "$HERE" && "$PYTHON_BIN" -c 'import envs, schedules; print(",".join(envs.study_tasks())); print(",".join(schedules.SCHEDULES))')" \
+known_lists() { # STUDY_ENVS (the study's tasks), ALL_ENVS (and those that extend it: MuJoCo) and ALL_SCHEDULES
+    local lists  # from envs.py and schedules.py, the one place that lists each
+    lists="$(cd "$HERE" && "$PYTHON_BIN" -c 'import envs, schedules; print(",".join(envs.study_tasks())); print(",".join(envs.study_tasks(extensions=True))); print(",".join(schedules.SCHEDULES))')" \
         || die "could not read the study's tasks from envs.py with $PYTHON_BIN"
-    ALL_ENVS="${lists%%$'\n'*}"
-    ALL_SCHEDULES="${lists##*$'\n'}"
+    { read -r STUDY_ENVS; read -r ALL_ENVS; read -r ALL_SCHEDULES; } <<< "$lists"
 }
 
 usage() {
     cat <<EOF
 usage: bash run_all.sh [options]
 
-  --envs LIST            comma list of tasks (default: all nine)
-                         allowed: ${ALL_ENVS//,/, }
+  --envs LIST            comma list of tasks (default: the study's nine; the MuJoCo tasks, which extend the study,
+                         run only when named); allowed: ${ALL_ENVS//,/, }
   --schedules LIST       comma list of strategies (default: all five): ${ALL_SCHEDULES//,/, }
   --seeds LIST           comma list of seeds, non-negative integers (default: 1,2,3,4,5)
   --jobs N               runs in parallel; with slurm, the array's throttle (default: number of cores, $(nproc))
@@ -113,7 +113,7 @@ if ((HELP)); then
     usage
     exit 0
 fi
-ENVS="${ENVS-$ALL_ENVS}"
+ENVS="${ENVS-$STUDY_ENVS}"
 SCHEDULES="${SCHEDULES-$ALL_SCHEDULES}"
 IFS=, read -r -a env_list <<< "$ENVS"
 IFS=, read -r -a schedule_list <<< "$SCHEDULES"

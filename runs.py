@@ -151,18 +151,6 @@ def run_fields(args_class) -> list[str]:
     return [f.name for f in dataclasses.fields(args_class) if f.metadata["group"] != RUNNING_GROUP]
 
 
-def study_table(args_class) -> str:
-    columns = {"total_timesteps": "T", "num_envs": "envs", "num_steps": "steps", "minibatch_size": "batch",
-               "update_epochs": "epochs", "gamma": "gamma", "gae_lambda": "lambda", "learning_rate": "lr",
-               "lr_schedule": "lr decay", "clip_init": "clip0"}
-    rows = [f"  {'task':<25}" + "".join(f"{header:>9}" for header in columns.values())]
-    for env_id in env_lib.STUDY_SETTINGS:
-        settings = {**dataclasses.asdict(args_class()), **env_lib.task_settings(env_id)}
-        rows.append(f"  {env_id:<25}" + "".join(f"{settings[key]:>9g}" if not isinstance(settings[key], str)
-                                                else f"{settings[key]:>9}" for key in columns))
-    return "\n".join(rows)
-
-
 def build_parser(args_class) -> Parser:
     """One flag per field of `args_class` (--num-envs for num_envs), in its groups, with the field's help line.
 
@@ -174,12 +162,15 @@ def build_parser(args_class) -> Parser:
         prog="ppo_clip.py",
         description="PPO-Clip with a time-dependent clipping range. Flags marked 'the study's value' default to the "
         "task's settings in the study (envs.py, docs/method.md), listed below.",
-        epilog="The study's settings (T: total timesteps; steps: per env per rollout; batch: minibatch size; lr decay: "
-        "--lr-schedule; clip0: --clip-init):\n" + study_table(args_class)
-        + "\nNormalisation: Acrobot, BipedalWalker and the PyBullet tasks. PyBullet: time feature, 256,256 ReLU nets, "
-        "gSDE (sample freq 4), log-std init -2, no orthogonal init. CarRacing: pixels through the Nature-CNN, gSDE "
-        "(sample freq 4), log-std init -2, no orthogonal init. Entropy coefficient: LunarLander 0.01, "
-        "BipedalWalker 0.001.",
+        epilog="The tasks' settings, by group (T: total timesteps; steps: per env per rollout; batch: "
+        "minibatch size; lr decay: --lr-schedule; clip0: --clip-init):\n"
+        + env_lib.settings_table(dataclasses.asdict(args_class()))
+        + "\nNormalisation: Acrobot, BipedalWalker, the PyBullet and the MuJoCo tasks. PyBullet: time feature, 256,256 "
+        "ReLU nets, gSDE (sample freq 4), log-std init -2, no orthogonal init. CarRacing: pixels through the "
+        "Nature-CNN, gSDE (sample freq 4), log-std init -2, no orthogonal init. Entropy coefficient: LunarLander 0.01, "
+        "BipedalWalker 0.001. MuJoCo (beyond the study): entropy / value-loss / grad-norm coefficients Hopper "
+        "0.00229519 / 0.835671 / 0.7, Walker2d 0.000585045 / 0.871923 / 1, HalfCheetah 0.000401762 / 0.58096 / 0.8; "
+        "Hopper and HalfCheetah: 256,256 ReLU nets, log-std init -2, no orthogonal init.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     groups = {}
@@ -301,7 +292,8 @@ def saved_settings(args) -> dict:
 
 def package_versions() -> dict:
     versions = {"python": platform.python_version()}
-    for package in ("torch", "gymnasium", "numpy", "box2d", "pybullet", "pybullet-envs-gymnasium", "tensorboard"):
+    for package in ("torch", "gymnasium", "numpy", "box2d", "pybullet", "pybullet-envs-gymnasium", "mujoco",
+                    "tensorboard"):
         try:
             versions[package] = metadata.version(package)
         except metadata.PackageNotFoundError:
@@ -654,6 +646,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             if options.checkpoint is None:
                 raise UsageError("--eval-only needs --checkpoint PATH")
             state = load_checkpoint(options.checkpoint, "--checkpoint")
+            env_lib.register(state["config"]["env_id"])  # a missing simulator: one line, not a traceback
             video_dir = options.checkpoint.parent / "videos" if options.capture_video else None
             evaluate(state, args_class, make_agent, max(options.eval_episodes, 1), device, video_dir)
             return 0
@@ -668,6 +661,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
                                                          options.truncation_bootstrap)
             checkpoint = load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
             config = checkpoint["config"] = {**LEGACY_SETTINGS, **checkpoint["config"]}
+            env_lib.register(config["env_id"])
             changed = [key for key, value in given_settings(args_class, options).items() if value != config[key]]
             if changed:
                 flags = ", ".join(f"--{key.replace('_', '-')} (saved: {config[key]})" for key in changed)
@@ -686,7 +680,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             prepare_run_dir(run_dir, options.overwrite)
             (run_dir / "config.json").write_text(json.dumps({**saved_settings(args), "versions": package_versions()},
                                                             indent=2))
-    except UsageError as error:
+    except (UsageError, env_lib.MissingPackage) as error:
         print(f"ppo_clip.py: error: {error}", file=sys.stderr)
         return 2
 
