@@ -49,7 +49,7 @@ class Args(runs.RunOptions):
     study's tasks replace the defaults with theirs (envs.STUDY_SETTINGS); the defaults are Stable-Baselines3's PPO,
     for any other gymnasium environment. How to run it (run directory, evaluation, device): runs.RunOptions."""
 
-    env_id: str = setting(TASK, "CartPole-v1", "gymnasium id; the study's tasks get its settings")
+    env_id: str = setting(TASK, "CartPole-v1", "gymnasium id; the tasks listed below get their settings")
     clip_schedule: str = setting(TASK, "constant", "how ε changes during training", choices=SCHEDULES)
     clip_init: float = setting(TASK, 0.2, "initial clip range ε0", low=0, low_open=True)
     clip_end: float | None = setting(TASK, None, "linear, exponential, zshape: final ε_end (default: 0; zshape 0.1)",
