@@ -390,7 +390,7 @@ def bootstrap_values(buffer: RolloutBuffer) -> torch.Tensor:
 
 
 def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_range: float | torch.Tensor) -> torch.Tensor:
-    """The PPO-Clip objective per sample, with this update's ε_t (the article's Eq. 1, Schulman et al. 2017):
+    """The PPO-Clip objective per sample, with this update's ε_t (the article's Eq. 4; Schulman et al. 2017, Eq. 7):
 
         min( r·Â, clip(r, 1 − ε_t, 1 + ε_t)·Â )
 

@@ -196,6 +196,11 @@ def ordered(values, order) -> list:
     return [v for v in order if v in values] + sorted(values - set(order))
 
 
+def ordered_tasks(env_ids) -> list[str]:
+    """Tasks in the order of envs.TASK_GROUPS (the study's, then those that extend it), then any others sorted."""
+    return ordered(env_ids, study_tasks(extensions=True))
+
+
 # ---- Statistics ------------------------------------------------------------------------------------------------------
 
 
@@ -521,7 +526,7 @@ def learning_curves(runs: list[Run], group: str, schedules: list[str], path: Pat
 def follows_the_run(schedule: str) -> bool:
     """Whether a strategy's ε depends on what the run does (it overrides `observe`, as movavg does), so that only
     its runs' logs can show it."""
-    return SCHEDULES[schedule].observe is not ClipSchedule.observe
+    return schedule in SCHEDULES and SCHEDULES[schedule].observe is not ClipSchedule.observe
 
 
 def schedule_figure(path: Path, runs: list[Run], title: str) -> Path:
@@ -548,7 +553,7 @@ def schedule_figure(path: Path, runs: list[Run], title: str) -> Path:
             if len(seeds) > 1:
                 std = seeds.std(axis=0, ddof=1)
                 ax.fill_between(fractions, mean - std, mean + std, color=line.get_color(), alpha=0.15, linewidth=0)
-        tasks = ", ".join(ordered({run.env_id for run in runs if run.clip_init == clip_init}, study_tasks()))
+        tasks = ", ".join(ordered_tasks({run.env_id for run in runs if run.clip_init == clip_init}))
         ax.set_title(f"ε0 = {clip_init:g}: {tasks}", fontsize=8)
         ax.set(xlabel="training progress t / T", ylabel="clipping range ε")
         ax.legend(fontsize=7, loc="upper right")
@@ -562,8 +567,7 @@ def used_clip_ranges(runs: list[Run], fractions: np.ndarray) -> dict[tuple[str, 
     progress values t/T in `fractions`: an array (seeds, fractions), interpolated between updates and held before
     the first."""
     logged = [run for run in runs if follows_the_run(run.schedule) and len(run.clip_ranges)]
-    schedules, envs = ordered({run.schedule for run in logged}, SCHEDULES), ordered({run.env_id for run in logged},
-                                                                                    study_tasks())
+    schedules, envs = list(SCHEDULES), ordered_tasks({run.env_id for run in logged})
     used = {}
     for run in sorted(logged, key=lambda run: (schedules.index(run.schedule), envs.index(run.env_id), run.seed)):
         used.setdefault((run.schedule, run.env_id), []).append(
@@ -664,7 +668,7 @@ def main(argv: list[str] | None = None) -> int:
         variant_runs = [run for run in runs if run.truncation_bootstrap == flag]
         if not variant_runs:
             continue
-        variants.append(variant := Variant(variant_runs, ordered({run.env_id for run in variant_runs}, study_tasks()),
+        variants.append(variant := Variant(variant_runs, ordered_tasks({run.env_id for run in variant_runs}),
                                            ordered({run.schedule for run in variant_runs}, SCHEDULES), out, suffix,
                                            title, references))
         sections.append(f"## {title[0].upper()}{title[1:]}")

@@ -1,4 +1,5 @@
-"""The five time-dependent clipping-range strategies of PPO-Clip (docs/method.md, "The five strategies").
+"""The five time-dependent clipping-range strategies of PPO-Clip: the article's Eqs. 5-9 (M. Farsang and
+L. Szegletes, "Controlling Agents by Constrained Policy Updates", 2021; docs/method.md, "The five strategies").
 
 Each strategy maps training progress to the clipping range ε_t used by one update:
 
@@ -55,7 +56,7 @@ class ClipSchedule:
 
 
 class ConstantClip(ClipSchedule):
-    """ε_t = ε0: the PPO-Clip of Schulman et al. (2017)."""
+    """ε_t = ε0 (the article's Eq. 5): the PPO-Clip of Schulman et al. (2017)."""
 
     def _at(self, fraction):
         return self.clip_init
@@ -74,14 +75,14 @@ class DecayingClip(ClipSchedule):
 
 
 class LinearClip(DecayingClip):
-    """ε_t = max(ε0 · (T − t)/T, ε_end)."""
+    """ε_t = max(ε0 · (T − t)/T, ε_end) (the article's Eq. 6, with ε_end = 0)."""
 
     def _at(self, fraction):
         return max(self.clip_init * (1.0 - fraction), self.clip_end)
 
 
 class ExponentialClip(DecayingClip):
-    """ε_t = max(α^(100·t/T) · ε0, ε_end): ε shrinks by a factor α every 1% of the run."""
+    """ε_t = max(α^(100·t/T) · ε0, ε_end) (the article's Eq. 7): ε shrinks by a factor α every 1% of the run."""
 
     def __init__(self, clip_init, clip_end, alpha):
         super().__init__(clip_init, clip_end)
@@ -98,9 +99,10 @@ class ExponentialClip(DecayingClip):
 class ZShapeClip(DecayingClip):
     """ε_t = ε_end + (ε0 − ε_end) / (1 + exp(10·(t − T/2)/(T/2))): a falling logistic curve.
 
-    It starts at ≈ε0, passes (ε0 + ε_end)/2 at t = T/2 and ends at ≈ε_end. The article prints
-    ε0 + ε_T / (1 + e^…), which would start at ε0 + ε_T and end at ε0, contradicting its own text ("starts
-    from ε0 … converges to ε_T"); the authors' code computes the form used here.
+    It starts at ≈ε0, passes (ε0 + ε_end)/2 at t = T/2 and ends at ≈ε_end. The article prints (its Eq. 8)
+    ε0 + ε_T / (1 + e^…), which would start at ε0 + ε_T and end at ε0, contradicting its own text (the curve
+    "starts slowly decaying from an initial value ϵ_0 [...] and finally converges to a final value of ϵ_T");
+    the authors' code computes the form used here.
     """
 
     def _at(self, fraction):
@@ -113,8 +115,8 @@ class MovingAverageClip(ClipSchedule):
 
     The window starts as n copies of ε0. After each update it receives the mean of |r − 1| (before clipping)
     over the update's last minibatch, as the authors' code computes it (--clip-feed last-epoch: over its last
-    epoch, the same quantity with less noise). Averaging the past ε values themselves, as the article's equation
-    reads literally, would never move.
+    epoch, the same quantity with less noise). The article's Eq. 9 reads as if the window held "the last n clipping
+    values, whose average is the current clipping range": averaging past ε values themselves would never move.
     """
 
     def __init__(self, clip_init, window, lower, upper):

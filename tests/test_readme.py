@@ -71,28 +71,39 @@ def test_a_new_task(registries, tmp_path, cli):
     assert code == 0, err
 
 
-def test_the_results_tables_are_the_committed_reports(tmp_path):
-    """Every table of the README's Results section is, to the letter, the file of results/report it names (as git
-    holds it), and report.py --readme is what puts it there."""
-    readme = (ROOT / "README.md").read_text()
-    results = readme[readme.index("## Results"):readme.index("## TensorBoard")]
+@pytest.mark.parametrize("page, section, least", [("README.md", ("## Results", "## Changing the method"), 1),
+                                                  ("results/README.md", ("## The tables", "## Running what"), 16)])
+def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_path):
+    """Every table of the README's Results section and of results/README.md is, to the letter, the file of
+    results/report it names (as git holds it), and report.py --readme is what puts it there."""
+    text = (ROOT / page).read_text()
+    text = text[text.index(section[0]):text.index(section[1])]
     if subprocess.run(["git", "status"], cwd=ROOT, capture_output=True).returncode != 0:
         pytest.skip("not a git checkout")
-    tables = report.README_TABLE.findall(results)
-    assert len(tables) >= 16
-    assert results.count("\n| task |") + results.count("\n| strategy |") == len(tables)  # no table without its file
+    tables = report.README_TABLE.findall(text)
+    assert len(tables) >= least
+    assert text.count("\n| task |") + text.count("\n| strategy |") == len(tables)  # no table without its file
     for name in tables:
         held = subprocess.run(["git", "show", f":{name}"], cwd=ROOT, capture_output=True, text=True).stdout
-        assert f"<!-- {name} -->\n{held.strip()}\n" in results, name
+        assert f"<!-- {name} -->\n{held.strip()}\n" in text, name
     # --readme rewrites exactly those tables from a report directory
     (tmp_path / "out").mkdir()
     for name in tables:
         (tmp_path / "out" / Path(name).name).write_text(f"### {Path(name).stem}\n\n| x |\n|---|\n| 1 |\n")
     copy = tmp_path / "README.md"
-    copy.write_text(readme)
+    copy.write_text(text)
     assert report.update_readme(copy, tmp_path / "out") == len(tables)
-    assert "| x |" in copy.read_text() and copy.read_text().count("\n| task |") == readme.count("\n| task |") - (
-        results.count("\n| task |"))
+    assert copy.read_text().count("| x |") == len(tables) and "\n| task |" not in copy.read_text()
+
+
+def test_the_readme_is_a_front_door():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.encode()) <= 16 * 1024
+    results = readme[readme.index("## Results"):readme.index("## Changing the method")]
+    assert len(results.encode()) <= 4 * 1024
+    assert "results/README.md" in results
+    for page in re.findall(r"\]\(((?:docs|results|benchmarks)/[\w./-]+?)(?:#[\w-]+)?\)", readme):
+        assert (ROOT / page).exists(), page
 
 
 def test_readme_marker_without_its_table_is_an_error(tmp_path):

@@ -326,6 +326,13 @@ def test_movavg_clip_ranges_in_the_schedule_figure(tmp_path):
         False, False, False, False, True]
 
 
+def test_runs_of_a_strategy_that_is_not_registered_here(tmp_path):
+    for schedule, seed in itertools.product(("constant", "cosine"), (1, 2, 3)):  # cosine: registered elsewhere
+        make_run(tmp_path, "Acrobot-v1", schedule, seed, [float(seed)] * 5, summary=True)
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    assert read_csv(tmp_path / "out" / "metric_II.csv")[0] == ["task", "constant", "cosine"]
+
+
 def test_a_reference_without_a_cell_shows_a_dash(report_dir, tmp_path):
     root, _ = report_dir
     (tmp_path / "ref.tsv").write_text("".join(line for line in REFERENCE.splitlines(keepends=True)
