@@ -41,6 +41,7 @@ def test_every_committed_run_finished_and_was_evaluated(tmp_path):
     assert sum(path.stat().st_size for path in copy.rglob("*") if path.is_file()) < 50e6
 
 
+@pytest.mark.slow  # rebuilds the whole report from every committed run
 def test_report_rebuilds_the_committed_tables_exactly(tmp_path):
     copy = committed_runs(tmp_path)
     out = tmp_path / "report"
