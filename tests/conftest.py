@@ -2,6 +2,7 @@ import csv
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -104,3 +105,32 @@ def make_run(root, env_id, schedule, seed, returns, finished=True, total=10_000,
     else:
         torch.save({"format": CHECKPOINT_FORMAT, "finished": finished}, run_dir / "checkpoint.pt")
     return run_dir
+
+
+def finish(process, timeout=300):
+    """A started process's exit code, stdout and stderr, once it ends."""
+    out, err = process.communicate(timeout=timeout)
+    return process.returncode, out, err
+
+
+def wait_until(condition, process, timeout=120):
+    """Poll `condition` while `process` runs: it must not end first."""
+    deadline = time.time() + timeout
+    while not condition():
+        assert process.poll() is None, "the run ended before it could be interrupted"
+        assert time.time() < deadline
+        time.sleep(0.02)
+
+
+def episode_rows(run_dir):
+    """The episodes that a run has logged so far."""
+    path = run_dir / "episodes.csv"
+    return path.read_text().count("\n") - 1 if path.exists() else 0
+
+
+def checkpoint_step(run_dir):
+    """The step of a run's last checkpoint; 0 while it has none (or one is being written)."""
+    try:
+        return torch.load(run_dir / "checkpoint.pt", weights_only=True)["global_step"]
+    except Exception:
+        return 0

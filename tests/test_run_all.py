@@ -12,8 +12,7 @@ import torch
 
 import envs
 import schedules
-from conftest import ROOT
-from test_resume import checkpoint_step, episode_rows, finish, wait_until
+from conftest import ROOT, checkpoint_step, episode_rows, finish, wait_until
 
 pytestmark = pytest.mark.slow  # trains, starts processes or runs the grid
 

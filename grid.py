@@ -1,0 +1,396 @@
+"""The study's grid as run_all.sh makes it: which runs to make, how each one starts, and where it runs.
+
+    python grid.py run [OPTIONS]    what run_all.sh execs (bash run_all.sh --help lists the options)
+    python grid.py task DIR N       make run N (0-based) of the task list in DIR: what a Slurm array task runs
+
+Tasks and budgets come from envs.py, strategies from schedules.py, run directories and their status from runs.py.
+Each run is one ppo_clip.py process, made here (--jobs at a time) or by one task of a Slurm job array. A run decides
+only when it starts whether to resume (start_flags), so that rerunning the same command, or a Slurm task that starts
+hours after it was submitted, continues whatever its directory holds by then.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+try:
+    import envs
+    import runs
+    import schedules
+except ImportError as error:  # run_all.sh's one-line error, not a traceback, for a Python without the packages
+    print(f"run_all.sh: error: {sys.executable} cannot import the project's modules ({error}); give --python the "
+          "Python of the project's environment", file=sys.stderr)
+    sys.exit(2)
+
+HERE = Path(__file__).absolute().parent  # not resolved: the commands name the directory as run_all.sh was given it
+SWITCHES = {"-h": "help", "--help": "help", "--dry-run": "dry_run", "--compile": "compile",
+            "--no-truncation-bootstrap": "no_bootstrap", "--wait": "wait"}
+VALUE_FLAGS = ("--envs", "--schedules", "--seeds", "--jobs", "--launcher", "--timesteps-scale", "--out", "--python",
+               "--partition", "--time", "--account", "--sbatch-args")
+SBATCH_FLAGS = ("--partition", "--time", "--account")  # passed on to sbatch as FLAG=VALUE
+NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
+
+
+class UsageError(Exception):
+    """A bad option: one line, 'run_all.sh: error: ...', exit code 2, nothing written."""
+
+
+def cores() -> int:
+    return len(os.sched_getaffinity(0))
+
+
+def usage() -> str:
+    allowed, strategies = ", ".join(envs.study_tasks(extensions=True)), ", ".join(schedules.SCHEDULES)
+    return f"""usage: bash run_all.sh [options]
+
+  --envs LIST            comma list of tasks (default: the study's nine; the MuJoCo tasks, which extend the study,
+                         run only when named); allowed: {allowed}
+  --schedules LIST       comma list of strategies (default: all five): {strategies}
+  --seeds LIST           comma list of seeds, non-negative integers (default: 1,2,3,4,5)
+  --jobs N               runs in parallel; with slurm, the array's throttle (default: number of cores, {cores()})
+  --launcher local|slurm run here, or submit one Slurm job array (one run per task, 1 CPU each) (default: local)
+  --timesteps-scale F    multiply every task's budget by F > 0 (default: 1)
+  --out DIR              where the runs go (default: runs/paper; with --timesteps-scale F: runs/paper-scaleF)
+  --dry-run              print one 'python ppo_clip.py ...' command per run to be made, and run nothing
+  --no-truncation-bootstrap
+                         run as the study's Stable-Baselines3 (< 1.4.0) did: a time limit ends an episode like a
+                         termination (no bootstrap from V(final observation)); the runs go to
+                         OUT/ENV__SCHEDULE__SEED__no-truncation-bootstrap
+  --compile              pass --compile to every run: torch.compile the loss, ~15-25% faster updates for the MLP
+                         tasks after 20-60 s of compilation per run (worth it for the 1e6 and 2e6 step budgets)
+  --python PATH          the Python to run with (default: $PYTHON, or python3 from PATH)
+ slurm only:
+  --partition P, --time T, --account A
+                         passed to sbatch as --partition, --time, --account
+  --sbatch-args "ARGS"   further sbatch flags, e.g. "--qos=low --mem-per-cpu=4G"
+  --wait                 wait for the array to finish, then make the report here; without it, the report is a
+                         Slurm job that starts once every task of the array has ended"""
+
+
+@dataclasses.dataclass
+class Grid:
+    """run_all.sh's options, checked."""
+
+    env_ids: list[str]
+    schedules: list[str]
+    seeds: list[int]
+    out: Path
+    scale: str  # as given: it names the default --out, and "1" means the study's budgets, passed as no flag
+    jobs: int
+    launcher: str
+    sbatch: list[str]  # sbatch's flags from --partition, --time, --account and --sbatch-args
+    dry_run: bool
+    compile: bool
+    no_bootstrap: bool
+    wait: bool
+
+
+def parse(argv: list[str]) -> dict:
+    """run_all.sh's options as given: strings, and True for the switches."""
+    given = {"sbatch": []}
+    argv = list(argv)
+    while argv:
+        option = argv.pop(0)
+        if option in SWITCHES:
+            given[SWITCHES[option]] = True
+            continue
+        if option not in VALUE_FLAGS:
+            raise UsageError(f"unknown option '{option}' (see --help)")
+        if not argv:
+            raise UsageError(f"{option} needs a value")
+        value = argv.pop(0)
+        if option in SBATCH_FLAGS:
+            given["sbatch"].append(f"{option}={value}")
+        elif option == "--sbatch-args":
+            given["sbatch"] += value.split()
+        else:
+            given[option[2:].replace("-", "_")] = value
+    return given
+
+
+def listed(flag: str, value: str, hint: str) -> list[str]:
+    if value == "":
+        raise UsageError(f"{flag} is empty; {hint}")
+    return value.split(",")
+
+
+def no_repeats(flag: str, items: list[str], key=str) -> None:
+    """Two runs of one directory at once would clobber each other."""
+    seen = set()
+    for item in items:
+        if key(item) in seen:
+            raise UsageError(f"{flag}: '{item}' is given twice")
+        seen.add(key(item))
+
+
+def check(given: dict) -> Grid:
+    """The options checked, every one of them before anything starts; UsageError names the flag and what it allows.
+    (--python is run_all.sh's: it has started this Python with it, so sys.executable is that Python.)"""
+    all_envs, all_schedules = envs.study_tasks(extensions=True), list(schedules.SCHEDULES)
+    allowed_envs, allowed_schedules = ", ".join(all_envs), ", ".join(all_schedules)
+    env_ids = listed("--envs", given.get("envs", ",".join(envs.study_tasks())), f"allowed: {allowed_envs}")
+    strategies = listed("--schedules", given.get("schedules", ",".join(all_schedules)), f"allowed: {allowed_schedules}")
+    seeds = listed("--seeds", given.get("seeds", "1,2,3,4,5"), "give non-negative integers such as 1,2,3")
+    for env_id in env_ids:
+        if env_id not in all_envs:
+            raise UsageError(f"--envs: unknown task '{env_id}'; allowed: {allowed_envs}")
+    for strategy in strategies:
+        if strategy not in all_schedules:
+            raise UsageError(f"--schedules: unknown strategy '{strategy}'; allowed: {allowed_schedules}")
+    for seed in seeds:
+        if not re.fullmatch("[0-9]+", seed):
+            raise UsageError(f"--seeds: '{seed}' is not a non-negative integer")
+    no_repeats("--envs", env_ids)
+    no_repeats("--schedules", strategies)
+    no_repeats("--seeds", seeds, key=int)  # 1 and 01 are one run directory
+    jobs = given.get("jobs", str(cores()))
+    if not re.fullmatch("[1-9][0-9]*", jobs):
+        raise UsageError(f"--jobs: '{jobs}' is not a positive integer")
+    launcher = given.get("launcher", "local")
+    if launcher not in ("local", "slurm"):
+        raise UsageError(f"--launcher: '{launcher}'; allowed: local, slurm")
+    scale = given.get("timesteps_scale", "1")
+    if not NUMBER.fullmatch(scale) or float(scale) <= 0:
+        raise UsageError(f"--timesteps-scale: '{scale}' is not a number > 0")
+    if launcher == "local" and (given["sbatch"] or given.get("wait")):
+        raise UsageError("--partition, --time, --account, --sbatch-args and --wait need --launcher slurm")
+    if launcher == "slurm" and not given.get("dry_run") and shutil.which("sbatch") is None:
+        raise UsageError("--launcher slurm: sbatch is not on PATH")
+    # A quick look at a smaller scale must not pass for the study's runs. Absolute: a Slurm task may start elsewhere.
+    out = Path.cwd() / (given.get("out") or ("runs/paper" if scale == "1" else f"runs/paper-scale{scale}"))
+    return Grid(env_ids=env_ids, schedules=strategies, seeds=[int(seed) for seed in seeds], out=out, scale=scale,
+                jobs=int(jobs), launcher=launcher, sbatch=given["sbatch"], dry_run=given.get("dry_run", False),
+                compile=given.get("compile", False), no_bootstrap=given.get("no_bootstrap", False),
+                wait=given.get("wait", False))
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    run_dir: Path
+    budget: int  # total timesteps
+    command: list[str]  # ppo_clip.py's, before start_flags
+
+
+def grid_runs(grid: Grid) -> list[Run]:
+    """Every run of the grid, task by task, then strategy, then seed."""
+    made = []
+    for env_id in grid.env_ids:
+        budget = max(1, round(envs.STUDY_SETTINGS[env_id]["total_timesteps"] * float(grid.scale)))
+        for strategy in grid.schedules:
+            for seed in grid.seeds:
+                name = runs.default_run_dir(env_id, strategy, seed, truncation_bootstrap=not grid.no_bootstrap).name
+                command = [sys.executable, str(HERE / "ppo_clip.py"), "--env-id", env_id, "--clip-schedule", strategy,
+                           "--seed", str(seed), "--run-dir", str(grid.out / name)]
+                if grid.scale != "1":
+                    command += ["--total-timesteps", str(budget)]
+                if grid.compile:
+                    command.append("--compile")
+                if grid.no_bootstrap:
+                    command.append("--no-truncation-bootstrap")
+                made.append(Run(grid.out / name, budget, command))
+    return made
+
+
+def status(run_dir: Path) -> str:
+    """runs.run_status, and 'unevaluated' for a finished run whose evaluation did not happen (--resume makes it)."""
+    found = runs.run_status(run_dir)
+    return "unevaluated" if found == "finished" and not (run_dir / "eval.json").exists() else found
+
+
+def saved_budget(run_dir: Path) -> int | None:
+    """The total timesteps that the run in `run_dir` was started with, where its config.json says."""
+    try:
+        config = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return config.get("total_timesteps") if isinstance(config, dict) else None
+
+
+def problem(run: Run, found: str) -> str | None:
+    """Why the grid cannot make `run` as it stands (its status is `found`), or None."""
+    if found == "started" and (run.run_dir / "checkpoint.pt").exists():
+        return f"{run.run_dir}: its checkpoint is unreadable; move the directory away to start the run over"
+    budget = saved_budget(run.run_dir)
+    if found != "absent" and budget is not None and budget != run.budget:
+        return f"{run.run_dir}: holds a run of {budget} timesteps, this grid asks for {run.budget}; use another --out"
+    return None
+
+
+def start_flags(run_dir: Path) -> list[str]:
+    """How a run starts, from what its directory holds when it starts: --resume from a checkpoint, --overwrite the
+    files of a run that stopped before its first checkpoint (ppo_clip.py refuses them otherwise), or a fresh start."""
+    if (run_dir / "checkpoint.pt").exists():
+        return ["--resume"]
+    return ["--overwrite"] if runs.run_files(run_dir) else []
+
+
+def write_task_list(out: Path, pending: list[Run]) -> Path:
+    """OUT/.grid/TIME.XXXXXXXX/: commands.txt and run_dirs.txt (line N+1: run N) and task.sh N, which makes run N.
+    One directory per invocation, so that the tasks of an array still queued from an earlier one read their own."""
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    (out / ".grid").mkdir(exist_ok=True)
+    directory = Path(tempfile.mkdtemp(prefix=time.strftime("%Y%m%dT%H%M%S.", time.gmtime()), dir=out / ".grid"))
+    (directory / "commands.txt").write_text("".join(shlex.join(run.command) + "\n" for run in pending))
+    (directory / "run_dirs.txt").write_text("".join(f"{run.run_dir}\n" for run in pending))
+    task = shlex.join([sys.executable, str(HERE / "grid.py"), "task", str(directory)])
+    (directory / "task.sh").write_text("#!/usr/bin/env bash\n# Make run number $1 (0-based) of commands.txt.\n"
+                                       f'exec {task} "$1"\n')
+    return directory
+
+
+def task_command(directory: Path, n: int) -> tuple[list[str], Path]:
+    """Run n of the task list in `directory`: its command with its start_flags as of now, and its log file."""
+    command = shlex.split((directory / "commands.txt").read_text().splitlines()[n])
+    run_dir = Path((directory / "run_dirs.txt").read_text().splitlines()[n])
+    return command + start_flags(run_dir), run_dir.parent / "logs" / f"{run_dir.name}.log"
+
+
+def open_log(path: Path, command: list[str]):
+    """The run's log, appended to: each start adds the time and the command, then the run's own output."""
+    log = open(path, "a")
+    log.write(f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {shlex.join(command)}\n")
+    log.flush()
+    return log
+
+
+def task(directory: Path, n: int) -> None:
+    """Make run n of the task list in `directory`, with its output in its log."""
+    command, log_path = task_command(directory, n)
+    log = open_log(log_path, command)
+    os.dup2(log.fileno(), sys.stdout.fileno())
+    os.dup2(log.fileno(), sys.stderr.fileno())
+    # The run replaces this process (as task.sh's shell, and Slurm's batch shell, were replaced by this one), so that
+    # SIGTERM from Slurm's time limit or scancel reaches the run itself, which then saves a checkpoint.
+    os.execv(command[0], command)
+
+
+def run_here(directory: Path, count: int, jobs: int) -> int:
+    """Make the `count` runs of the task list in `directory` here, `jobs` at a time. SIGINT and SIGTERM go on to the
+    running runs, which finish their iteration, save a checkpoint and exit, and no further run starts.
+    Returns 0 if every run succeeded, 1 if one failed, and 128 + the signal's number if stopped by one."""
+    waiting, running, stopped_by, failed = list(range(count)), [], [], False
+
+    def forward(signum, frame):
+        stopped_by.append(signum)
+        for process in running:
+            process.send_signal(signum)
+
+    previous = {signum: signal.signal(signum, forward) for signum in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while running or (waiting and not stopped_by):
+            while waiting and not stopped_by and len(running) < jobs:
+                command, log_path = task_command(directory, waiting.pop(0))
+                with open_log(log_path, command) as log:
+                    # Its own process group: a Ctrl-C in the terminal reaches the run once, through forward(). Twice
+                    # would stop it at once, without a checkpoint.
+                    running.append(subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=log,
+                                                    stderr=subprocess.STDOUT, process_group=0))
+            os.waitid(os.P_ALL, 0, os.WEXITED | os.WNOWAIT)  # until a run ends; poll() below collects it
+            for process in [process for process in running if process.poll() is not None]:
+                running.remove(process)
+                failed |= process.returncode != 0
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    return 128 + stopped_by[0] if stopped_by else int(failed)
+
+
+def report(out: Path) -> int:
+    return subprocess.run([sys.executable, str(HERE / "report.py"), str(out)]).returncode
+
+
+def say(message: str) -> None:
+    print(f"run_all.sh: {message}", file=sys.stderr)
+
+
+def submit(grid: Grid, directory: Path, count: int) -> int:
+    """One Slurm job array, one task with 1 CPU per run, at most --jobs at a time; then the report, made here after
+    the array with --wait, or else by a job that starts when every task has ended."""
+    out, task_script = grid.out, shlex.quote(str(directory / "task.sh"))
+    # --signal: SIGTERM 5 minutes before the time limit, to the batch shell, which task.sh makes the run itself.
+    array = subprocess.run(
+        ["sbatch", "--parsable", "--job-name=ppo-clip-grid", f"--array=0-{count - 1}%{grid.jobs}", "--cpus-per-task=1",
+         "--ntasks=1", "--signal=B:TERM@300", f"--output={out}/logs/slurm-%A_%a.out", *grid.sbatch,
+         *(["--wait"] if grid.wait else []), f"--wrap=exec bash {task_script} $SLURM_ARRAY_TASK_ID"],
+        stdout=subprocess.PIPE, text=True)
+    if array.returncode:
+        say(f"the array ended with failed tasks (or sbatch failed); see {out}/logs/")
+        report(out)
+        return 1
+    array_job = array.stdout.strip().split(";")[0]  # --parsable: JOB or JOB;CLUSTER
+    if grid.wait:
+        say(f"Slurm array {array_job} finished")
+        return report(out)
+    report_job = subprocess.run(
+        ["sbatch", "--parsable", "--job-name=ppo-clip-report", f"--dependency=afterany:{array_job}", "--ntasks=1",
+         "--cpus-per-task=1", f"--output={out}/logs/slurm-report-%j.out", *grid.sbatch,
+         f"--wrap={shlex.join([sys.executable, str(HERE / 'report.py'), str(out)])}"],
+        stdout=subprocess.PIPE, text=True)
+    if report_job.returncode:
+        return report_job.returncode
+    say(f"submitted Slurm array {array_job} ({count} runs) and report job {report_job.stdout.strip().split(';')[0]}, "
+        f"which starts when every task has ended; the report goes to {out}/report")
+    return 0
+
+
+def make(grid: Grid) -> int:
+    """The runs that are not finished: printed (--dry-run), or made here or on Slurm; then report.py. Exit codes: 0,
+    1 some runs failed, 2 a run directory in the way (one line each), 128 + N stopped by signal N."""
+    every_run = grid_runs(grid)
+    found = [status(run.run_dir) for run in every_run]
+    problems = [text for text in map(problem, every_run, found) if text]
+    if problems:
+        print("".join(f"run_all.sh: error: {text}\n" for text in problems), end="", file=sys.stderr)
+        return 2
+    pending = [run for run, run_status in zip(every_run, found, strict=True) if run_status != "finished"]
+    skipped = len(every_run) - len(pending)
+    if grid.dry_run:
+        for run in pending:
+            print(shlex.join(run.command + start_flags(run.run_dir)))
+        say(f"{len(pending)} runs to make, {skipped} finished runs skipped (dry run: nothing started)")
+        return 0
+    say(f"{len(pending)} runs to make, {skipped} finished runs skipped; out: {grid.out}")
+    if not pending:
+        return report(grid.out)
+    directory = write_task_list(grid.out, pending)
+    if grid.launcher == "slurm":
+        return submit(grid, directory, len(pending))
+    code = run_here(directory, len(pending), grid.jobs)
+    if code > 1:
+        say("stopped: the runs that were running saved a checkpoint; rerun the same command to continue")
+        return code
+    if code:
+        say(f"some runs failed; see {grid.out}/logs/. Rerun the same command to retry them.")
+    return report(grid.out) or code
+
+
+def main(argv: list[str]) -> int:
+    if len(argv) == 3 and argv[0] == "task" and argv[2].isdigit():
+        task(Path(argv[1]), int(argv[2]))
+    if argv[:1] != ["run"]:
+        print(__doc__.split("\n\n")[1], file=sys.stderr)
+        return 2
+    try:
+        given = parse(argv[1:])
+        if given.get("help"):
+            print(usage())
+            return 0
+        return make(check(given))
+    except UsageError as error:
+        print(f"run_all.sh: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,191 @@
+"""grid.py, behind run_all.sh, without training: the runs of a grid, which are finished, how each one starts (decided
+when it starts), the directories in the way, the task list, and local runs (at most --jobs at a time, their logs, the
+signals they get). tests/test_run_all.py runs run_all.sh itself, with ppo_clip.py and Slurm."""
+
+import json
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+import envs
+import grid
+import runs
+import schedules
+from conftest import ROOT, finish, wait_until
+
+
+def checked(out, *argv):
+    return grid.check(grid.parse(["--out", str(out), *map(str, argv)]))
+
+
+def checkpoint(run_dir, finished):
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(json.dumps({"total_timesteps": 100_000}))
+    torch.save({"format": runs.CHECKPOINT_FORMAT, "finished": finished}, run_dir / "checkpoint.pt")
+
+
+def test_the_default_grid_is_the_study(tmp_path):
+    made = grid.grid_runs(checked(tmp_path))
+    assert [run.run_dir for run in made] == [tmp_path / runs.default_run_dir(env_id, strategy, seed).name
+                                             for env_id in envs.study_tasks() for strategy in schedules.SCHEDULES
+                                             for seed in range(1, 6)]
+    assert all(run.budget == envs.STUDY_SETTINGS[run.command[run.command.index("--env-id") + 1]]["total_timesteps"]
+               for run in made)
+    assert all("--total-timesteps" not in run.command and "--compile" not in run.command for run in made)
+
+
+def test_scale_and_variant(tmp_path):
+    [run] = grid.grid_runs(checked(tmp_path, "--envs", "Acrobot-v1", "--schedules", "movavg", "--seeds", "3",
+                                   "--timesteps-scale", "1e-3", "--no-truncation-bootstrap", "--compile"))
+    assert run.run_dir == tmp_path / ("Acrobot-v1__movavg__3" + runs.NO_BOOTSTRAP_SUFFIX)
+    assert run.budget == 200
+    assert run.command[-4:] == ["--total-timesteps", "200", "--compile", "--no-truncation-bootstrap"]
+    assert run.command[:2] == [sys.executable, str(ROOT / "ppo_clip.py")]
+
+
+def test_each_run_is_skipped_resumed_restarted_or_started(tmp_path, capsys):
+    out = tmp_path / "grid"
+    evaluated, unevaluated, interrupted, started = (out / f"CartPole-v1__constant__{seed}" for seed in (1, 2, 3, 4))
+    checkpoint(evaluated, finished=True)
+    (evaluated / "eval.json").write_text("{}")
+    checkpoint(unevaluated, finished=True)
+    checkpoint(interrupted, finished=False)
+    started.mkdir()
+    (started / "episodes.csv").write_text("global_step,return,length\n")  # stopped before its first checkpoint
+    assert grid.make(checked(out, "--envs", "CartPole-v1", "--schedules", "constant", "--dry-run")) == 0
+    printed, messages = capsys.readouterr()
+    flags = {line.split()[line.split().index("--seed") + 1]: line.split()[-1] for line in printed.splitlines()}
+    assert flags == {"2": "--resume", "3": "--resume", "4": "--overwrite", "5": str(out / "CartPole-v1__constant__5")}
+    assert messages == "run_all.sh: 4 runs to make, 1 finished runs skipped (dry run: nothing started)\n"
+    assert sorted(path.name for path in out.iterdir()) == sorted(path.name for path in (evaluated, unevaluated,
+                                                                                           interrupted, started))
+
+
+def test_directories_in_the_way_stop_the_grid_before_it_starts(tmp_path, capsys):
+    damaged, other_budget = tmp_path / "Pendulum-v1__zshape__1", tmp_path / "Pendulum-v1__zshape__2"
+    damaged.mkdir()
+    (damaged / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    checkpoint(other_budget, finished=False)  # 100,000 steps, not Pendulum's budget
+    assert grid.make(checked(tmp_path, "--envs", "Pendulum-v1", "--schedules", "zshape", "--dry-run")) == 2
+    printed, messages = capsys.readouterr()
+    assert printed == "" and messages.splitlines() == [
+        f"run_all.sh: error: {damaged}: its checkpoint is unreadable; move the directory away to start the run over",
+        f"run_all.sh: error: {other_budget}: holds a run of 100000 timesteps, this grid asks for "
+        f"{envs.STUDY_SETTINGS['Pendulum-v1']['total_timesteps']}; use another --out"]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "1,01"], "--seeds: '01' is given twice"),  # one run directory, CartPole-v1__constant__1
+    (["--envs", "CartPole-v1,Hopper-v5,CartPole-v1"], "--envs: 'CartPole-v1' is given twice"),
+    (["--schedules", ""], "--schedules is empty; allowed: " + ", ".join(schedules.SCHEDULES)),
+    (["--timesteps-scale", "1e"], "--timesteps-scale: '1e' is not a number > 0"),
+    (["--wait"], "--partition, --time, --account, --sbatch-args and --wait need --launcher slurm"),
+    (["--out"], "--out needs a value"),
+    (["--out=x"], "unknown option '--out=x' (see --help)"),
+])
+def test_bad_options(argv, message):
+    with pytest.raises(grid.UsageError) as error:
+        grid.check(grid.parse(argv))
+    assert str(error.value) == message
+
+
+def test_slurm_options_go_to_sbatch(tmp_path):
+    options = checked(tmp_path, "--launcher", "slurm", "--dry-run", "--partition", "cpu", "--sbatch-args",
+                      " --qos=low  --mem-per-cpu=4G", "--time", "1:00:00", "--jobs", "7")
+    assert options.sbatch == ["--partition=cpu", "--qos=low", "--mem-per-cpu=4G", "--time=1:00:00"]
+    assert options.jobs == 7 and options.launcher == "slurm"
+
+
+def test_a_run_starts_as_its_directory_stands_when_it_starts(tmp_path):
+    run_dir = tmp_path / "CartPole-v1__linear__1"
+    [run] = grid.grid_runs(checked(tmp_path, "--envs", "CartPole-v1", "--schedules", "linear", "--seeds", "1"))
+    directory = grid.write_task_list(tmp_path, [run])
+    assert directory.parent == tmp_path / ".grid" and (tmp_path / "logs").is_dir()
+    assert grid.task_command(directory, 0) == (run.command, tmp_path / "logs" / "CartPole-v1__linear__1.log")
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text("{}")
+    assert grid.task_command(directory, 0)[0] == [*run.command, "--overwrite"]
+    checkpoint(run_dir, finished=False)
+    assert grid.task_command(directory, 0)[0] == [*run.command, "--resume"]
+
+
+# A stand-in for ppo_clip.py: marks its start, records each SIGINT or SIGTERM, and exits 130 half a second after the
+# first (long enough for a second one to arrive); without a signal, exits with its second argument after a moment.
+STAND_IN = """
+import os, pathlib, signal, sys, time
+run_dir = pathlib.Path(sys.argv[1])
+run_dir.mkdir()
+signals = []
+for signum in (signal.SIGINT, signal.SIGTERM):
+    signal.signal(signum, lambda signum, frame: signals.append(signum))
+print("started", os.getpid(), flush=True)
+deadline = time.time() + float(sys.argv[3])
+while time.time() < deadline and not signals:
+    time.sleep(0.01)
+if signals:
+    time.sleep(0.5)
+    (run_dir / "signals").write_text(" ".join(map(str, signals)))
+    sys.exit(130)
+sys.exit(int(sys.argv[2]))
+"""
+
+
+def task_list(out, *stand_ins):
+    """A task list of stand-ins for runs: (name, exit code, seconds) each."""
+    (out / "stand_in.py").write_text(STAND_IN)
+    return grid.write_task_list(out, [
+        grid.Run(out / name, 1, [sys.executable, str(out / "stand_in.py"), str(out / name), str(code), str(seconds)])
+        for name, code, seconds in stand_ins])
+
+
+def run_here(directory, count, jobs):
+    """grid.run_here in its own process and process group, as run_all.sh runs it from a terminal."""
+    return subprocess.Popen([sys.executable, "-c", "import sys; from pathlib import Path; import grid; "
+                             f"sys.exit(grid.run_here(Path({str(directory)!r}), {count}, {jobs}))"],
+                            cwd=ROOT, process_group=0, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def started(log):
+    return log.exists() and "started" in log.read_text()
+
+
+def test_local_runs_go_jobs_at_a_time_and_log_each_start(tmp_path):
+    directory = task_list(tmp_path, ("a", 0, 0.3), ("b", 3, 0.3), ("c", 0, 0.3))
+    process = run_here(directory, 3, 2)
+    assert process.wait(timeout=120) == 1  # b failed
+    for name, code in zip("abc", "030", strict=True):
+        when, command, output = re.fullmatch(r"(\S+) (.*)\n(started \d+)\n", (tmp_path / "logs" / f"{name}.log")
+                                             .read_text()).groups()
+        assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", when)
+        assert command == shlex.join([sys.executable, str(tmp_path / "stand_in.py"), str(tmp_path / name), code, "0.3"])
+    starts = {name: os.stat(tmp_path / name).st_mtime for name in "abc"}
+    assert starts["c"] >= min(starts["a"], starts["b"]) + 0.3  # c waited for a slot
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_reaches_each_run_once_and_starts_no_more(tmp_path, signum):
+    directory = task_list(tmp_path, ("a", 0, 60), ("b", 0, 60), ("c", 0, 60))
+    process = run_here(directory, 3, 2)
+    wait_until(lambda: started(tmp_path / "logs" / "a.log") and started(tmp_path / "logs" / "b.log"), process)
+    start = time.time()
+    os.killpg(process.pid, signum)  # as a terminal's Ctrl-C does: to the foreground process group
+    assert process.wait(timeout=60) == 128 + signum and time.time() - start < 30
+    assert [(tmp_path / name / "signals").read_text() for name in "ab"] == [str(int(signum))] * 2
+    assert not (tmp_path / "c").exists() and not (tmp_path / "logs" / "c.log").exists()
+
+
+def test_a_slurm_task_becomes_the_run(tmp_path):
+    """task.sh N execs grid.py, which execs run N: Slurm's SIGTERM to the batch shell reaches the run itself."""
+    directory = task_list(tmp_path, ("a", 0, 1), ("b", 4, 0))
+    process = subprocess.Popen(["bash", str(directory / "task.sh"), "1"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    assert finish(process)[0] == 4
+    assert (tmp_path / "logs" / "b.log").read_text().splitlines()[1:] == [f"started {process.pid}"]
+    assert not (tmp_path / "a").exists()
