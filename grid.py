@@ -203,9 +203,12 @@ def grid_runs(grid: Grid) -> list[Run]:
 
 
 def status(run_dir: Path) -> str:
-    """runs.run_status, and 'unevaluated' for a finished run whose evaluation did not happen (--resume makes it)."""
+    """runs.run_status, and 'unevaluated' for a finished run whose evaluation did not happen and can (--resume makes
+    it from the checkpoint). A finished run kept without its checkpoint (results/) is finished: there is nothing to
+    evaluate, and starting it over would delete it."""
     found = runs.run_status(run_dir)
-    return "unevaluated" if found == "finished" and not (run_dir / "eval.json").exists() else found
+    unevaluated = not (run_dir / "eval.json").exists() and (run_dir / "checkpoint.pt").exists()
+    return "unevaluated" if found == "finished" and unevaluated else found
 
 
 def saved_budget(run_dir: Path) -> int | None:

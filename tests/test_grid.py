@@ -68,6 +68,17 @@ def test_each_run_is_skipped_resumed_restarted_or_started(tmp_path, capsys):
                                                                                            interrupted, started))
 
 
+def test_a_finished_run_kept_without_checkpoint_or_evaluation_is_not_started_over(tmp_path, capsys):
+    kept = tmp_path / "CartPole-v1__constant__1"  # as results/ keeps a run, here without its eval.json
+    kept.mkdir()
+    (kept / "config.json").write_text(json.dumps({"total_timesteps": 100_000}))
+    (kept / "summary.json").write_text(json.dumps({"finished": True}))
+    assert grid.status(kept) == "finished"
+    assert grid.make(checked(tmp_path, "--envs", "CartPole-v1", "--schedules", "constant", "--seeds", "1",
+                             "--dry-run")) == 0
+    assert capsys.readouterr().err == "run_all.sh: 0 runs to make, 1 finished runs skipped (dry run: nothing started)\n"
+
+
 def test_directories_in_the_way_stop_the_grid_before_it_starts(tmp_path, capsys):
     damaged, other_budget = tmp_path / "Pendulum-v1__zshape__1", tmp_path / "Pendulum-v1__zshape__2"
     damaged.mkdir()
