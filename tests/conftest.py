@@ -134,3 +134,23 @@ def checkpoint_step(run_dir):
         return torch.load(run_dir / "checkpoint.pt", weights_only=True)["global_step"]
     except Exception:
         return 0
+
+
+def start(*args):
+    """ppo_clip.py started in a subprocess (without evaluation), to be signalled or waited for with `finish`."""
+    return subprocess.Popen([sys.executable, str(ROOT / "ppo_clip.py"), "--eval-episodes", "0", *map(str, args)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def assert_same_run(resumed_dir, reference_dir):
+    """Two finished runs ended alike: the same weights, normalisation statistics, schedule state and episodes."""
+    resumed = torch.load(resumed_dir / "checkpoint.pt", weights_only=True)
+    reference = torch.load(reference_dir / "checkpoint.pt", weights_only=True)
+    assert resumed["finished"] and reference["finished"]
+    assert resumed["global_step"] == reference["global_step"]
+    assert resumed["agent"].keys() == reference["agent"].keys()
+    for name, tensor in reference["agent"].items():
+        assert torch.equal(resumed["agent"][name], tensor), name
+    assert resumed["normalization"] == reference["normalization"]
+    assert resumed["schedule"] == reference["schedule"]
+    assert (resumed_dir / "episodes.csv").read_text() == (reference_dir / "episodes.csv").read_text()

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import runs
-from ppo_clip import ActorCritic, NatureCNN, clipped_surrogate, minibatch_loss
+from ppo_clip import ActorCritic, Args, NatureCNN, clipped_surrogate, make_optimizer, minibatch_loss
 
 
 def ppo_loss(agent, obs, actions, old_logprobs, advantages, returns):
@@ -19,23 +19,31 @@ def ppo_loss(agent, obs, actions, old_logprobs, advantages, returns):
             - 0.01 * dist.entropy().mean())
 
 
-def test_fused_adam_matches_plain_adam():
+def test_make_optimizer_is_a_fused_adam_that_matches_plain_adam():
+    """make_optimizer: Adam at the run's learning rate with SB3's eps, fused, stepping as the plain loop does."""
     obs_space = gym.spaces.Box(-1, 1, (6,), np.float32)
     act_space = gym.spaces.Box(-1, 1, (2,), np.float32)
     torch.manual_seed(4)
     batch = (torch.randn(128, 6), torch.randn(128, 2), torch.randn(128), torch.randn(128), torch.randn(128))
+    args = Args(learning_rate=1e-3)
     agents = []
-    for fused in (False, True):
+    for make in (lambda agent: torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5, fused=False),
+                 lambda agent: make_optimizer(agent, args)):
         torch.manual_seed(5)
         agent = ActorCritic(obs_space, act_space, [32, 32], "tanh", True, -0.5)
-        optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5, fused=fused)
+        optimizer = make(agent)
         for _ in range(20):
             optimizer.zero_grad()
             ppo_loss(agent, *batch).backward()
             torch.nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
             optimizer.step()
         agents.append(agent)
-    for plain, fused in zip(agents[0].parameters(), agents[1].parameters(), strict=True):
+    assert {key: optimizer.defaults[key] for key in ("lr", "eps", "fused")} == {"lr": 1e-3, "eps": 1e-5, "fused": True}
+    assert [len(group["params"]) for group in optimizer.param_groups] == [len(list(agents[1].parameters()))]
+    torch.manual_seed(5)
+    initial = ActorCritic(obs_space, act_space, [32, 32], "tanh", True, -0.5)
+    for start, plain, fused in zip(initial.parameters(), agents[0].parameters(), agents[1].parameters(), strict=True):
+        assert not torch.equal(fused, start)  # every parameter trained
         assert torch.allclose(plain, fused, atol=1e-5)
 
 

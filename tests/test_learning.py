@@ -6,8 +6,7 @@ by side in two processes. On CPU a seed gives the same episodes every time, so t
 
 import pytest
 
-from conftest import read_episodes
-from test_resume import finish, start
+from conftest import finish, read_episodes, start
 
 pytestmark = pytest.mark.slow
 

@@ -15,8 +15,7 @@ import envs
 import ppo_clip
 import runs
 import schedules
-from conftest import ROOT, read_episodes, resolve
-from test_resume import assert_same_run, checkpoint_step, finish, start, wait_until
+from conftest import ROOT, assert_same_run, checkpoint_step, finish, read_episodes, resolve, start, wait_until
 
 MUJOCO = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"]
 # Each value as DLR-RM/rl-baselines3-zoo's hyperparams/ppo.yml writes it for the v4 task, keys renamed to Args'.

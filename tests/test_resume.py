@@ -2,59 +2,13 @@
 
 import json
 import signal
-import subprocess
-import sys
-import time
 
 import pytest
 import torch
 
-from conftest import ROOT, scalars
+from conftest import assert_same_run, checkpoint_step, episode_rows, finish, scalars, start, wait_until
 
 pytestmark = pytest.mark.slow  # trains, starts processes or runs the grid
-
-
-def start(*args):
-    return subprocess.Popen([sys.executable, str(ROOT / "ppo_clip.py"), "--eval-episodes", "0", *map(str, args)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def finish(process, timeout=300):
-    out, err = process.communicate(timeout=timeout)
-    return process.returncode, out, err
-
-
-def wait_until(condition, process, timeout=120):
-    deadline = time.time() + timeout
-    while not condition():
-        assert process.poll() is None, "the run ended before it could be interrupted"
-        assert time.time() < deadline
-        time.sleep(0.02)
-
-
-def episode_rows(run_dir):
-    path = run_dir / "episodes.csv"
-    return path.read_text().count("\n") - 1 if path.exists() else 0
-
-
-def checkpoint_step(run_dir):
-    try:
-        return torch.load(run_dir / "checkpoint.pt", weights_only=True)["global_step"]
-    except Exception:
-        return 0
-
-
-def assert_same_run(resumed_dir, reference_dir):
-    resumed = torch.load(resumed_dir / "checkpoint.pt", weights_only=True)
-    reference = torch.load(reference_dir / "checkpoint.pt", weights_only=True)
-    assert resumed["finished"] and reference["finished"]
-    assert resumed["global_step"] == reference["global_step"]
-    assert resumed["agent"].keys() == reference["agent"].keys()
-    for name, tensor in reference["agent"].items():
-        assert torch.equal(resumed["agent"][name], tensor), name
-    assert resumed["normalization"] == reference["normalization"]
-    assert resumed["schedule"] == reference["schedule"]
-    assert (resumed_dir / "episodes.csv").read_text() == (reference_dir / "episodes.csv").read_text()
 
 
 def clip_range_steps(run_dir):

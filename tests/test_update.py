@@ -1,6 +1,8 @@
 """ppo_update: every minibatch of every epoch is trained on once, and the logged statistics are the means over
 the minibatches of what each one computed (kept in tensors during the update, summarised once at its end)."""
 
+import dataclasses
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -11,20 +13,28 @@ from ppo_clip import LOGGED, ActorCritic, Args, RolloutBuffer, minibatch_loss, p
 CONFIG = Args(minibatch_size=16, update_epochs=3, vf_coef=0.5, ent_coef=0.01, max_grad_norm=0.5)
 
 
-@pytest.mark.parametrize("action_space", [gym.spaces.Discrete(3), gym.spaces.Box(-1, 1, (2,), np.float32)])
-def test_statistics_are_means_over_the_minibatches(action_space):
+SPACES = [gym.spaces.Discrete(3), gym.spaces.Box(-1, 1, (2,), np.float32)]
+
+
+def rollout(action_space):
+    """An agent, its optimizer and a rollout of 8 envs × 8 steps (4 minibatches of 16 per epoch) to update on."""
     obs_space = gym.spaces.Box(-1, 1, (4,), np.float32)
     torch.manual_seed(3)
     agent = ActorCritic(obs_space, action_space, [16], "tanh", True, -0.5)
     optimizer = torch.optim.Adam(agent.parameters(), lr=3e-3, eps=1e-5)
-    buffer = RolloutBuffer(8, 8, obs_space, action_space, "cpu")  # a batch of 64: 4 minibatches per epoch
+    buffer = RolloutBuffer(8, 8, obs_space, action_space, "cpu")
     buffer.obs[:] = torch.randn(8, 8, 4)
     with torch.no_grad():
         dist, _ = agent(buffer.obs.flatten(0, 1))
         actions = dist.sample()
         buffer.actions[:] = actions.view(buffer.actions.shape)
         buffer.logprobs[:] = (dist.log_prob(actions) + 0.2 * torch.randn(64)).view(8, 8)
-    advantages, returns = torch.randn(8, 8), torch.randn(8, 8)
+    return agent, optimizer, buffer, torch.randn(8, 8), torch.randn(8, 8)
+
+
+@pytest.mark.parametrize("action_space", SPACES)
+def test_statistics_are_means_over_the_minibatches(action_space):
+    agent, optimizer, buffer, advantages, returns = rollout(action_space)
 
     calls = []
 
@@ -63,3 +73,26 @@ def test_statistics_are_means_over_the_minibatches(action_space):
         assert logged[0, 3].item() == pytest.approx(np.exp(-0.5), rel=1e-5)  # the first step sees the initial σ
     else:
         assert "policy/action_std" not in stats
+
+
+@pytest.mark.parametrize("action_space", SPACES)
+def test_every_step_clips_the_global_gradient_norm(action_space):
+    agent, optimizer, buffer, advantages, returns = rollout(action_space)
+    config = dataclasses.replace(CONFIG, max_grad_norm=0.01)
+    # The gradient of a minibatch, unclipped, is far above the bound, so that a step without the clip exceeds it.
+    samples = (buffer.obs, buffer.actions, buffer.logprobs, advantages, returns)
+    minibatch = (tensor[:2].flatten(0, 1) for tensor in samples)
+    loss, *_ = minibatch_loss(agent, *minibatch, clip_range=0.2, vf_coef=config.vf_coef, ent_coef=config.ent_coef)
+    loss.backward()
+    assert global_norm(agent) > 10 * config.max_grad_norm
+    agent.zero_grad()
+
+    norms = []  # the global norm of each step's gradient, as the optimizer is about to apply it
+    optimizer.register_step_pre_hook(lambda *_: norms.append(global_norm(agent)))
+    ppo_update(agent, optimizer, buffer, advantages, returns, 0.2, config)
+    assert len(norms) == 3 * 4
+    assert norms == pytest.approx([config.max_grad_norm] * len(norms), rel=1e-4)
+
+
+def global_norm(agent) -> float:
+    return torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in agent.parameters()])).item()
