@@ -19,6 +19,7 @@ gymnasium's own vector observation wrappers refuse SAME_STEP, which is one reaso
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import io
 import multiprocessing
@@ -47,7 +48,7 @@ _PYBULLET = {
     "log_std_init": -2.0,
     "ortho_init": False,
     "activation": "relu",
-    "net_arch": (256, 256),
+    "net_arch": [256, 256],
     "clip_init": 0.4,
     "learning_rate": 3e-5,
     "num_steps": 512,
@@ -59,7 +60,7 @@ _PYBULLET = {
 # MuJoCo tasks: what the Zoo's three entries share, and the policy_kwargs of Hopper's and HalfCheetah's,
 # dict(log_std_init=-2, ortho_init=False, activation_fn=nn.ReLU, net_arch=dict(pi=[256, 256], vf=[256, 256])).
 _MUJOCO = {"total_timesteps": 1_000_000, "normalize": True, "num_envs": 1, "num_steps": 512}
-_ZOO_MUJOCO_NETWORK = {"net_arch": (256, 256), "activation": "relu", "log_std_init": -2.0, "ortho_init": False}
+_ZOO_MUJOCO_NETWORK = {"net_arch": [256, 256], "activation": "relu", "log_std_init": -2.0, "ortho_init": False}
 
 STUDY_SETTINGS = {
     "CartPole-v1": {
@@ -85,10 +86,10 @@ STUDY_SETTINGS = {
     "HopperBulletEnv-v0": {**_PYBULLET, "total_timesteps": 1_000_000, "gamma": 0.99, "gae_lambda": 0.92},
     "Walker2DBulletEnv-v0": {**_PYBULLET, "total_timesteps": 2_000_000, "gamma": 0.99, "gae_lambda": 0.92},
     "HalfCheetahBulletEnv-v0": {**_PYBULLET, "total_timesteps": 2_000_000, "gamma": 0.99, "gae_lambda": 0.9},
-    # Pixels through the Nature-CNN, whose 512 features feed the heads directly (no hidden layers: net_arch ()).
+    # Pixels through the Nature-CNN, whose 512 features feed the heads directly (no hidden layers: net_arch []).
     "CarRacing-v3": {
         "total_timesteps": 1_000_000, "num_envs": 8, "num_steps": 512, "minibatch_size": 128, "update_epochs": 20,
-        "gamma": 0.99, "gae_lambda": 0.9, "learning_rate": 3e-5, "pixels": True, "net_arch": (),
+        "gamma": 0.99, "gae_lambda": 0.9, "learning_rate": 3e-5, "pixels": True, "net_arch": [],
         "use_sde": True, "sde_sample_freq": 4, "log_std_init": -2.0, "ortho_init": False, "clip_init": 0.4,
     },
     # MuJoCo, beyond the study: the RL Zoo's tuned settings for the v4 tasks (the v5 tasks have none), every key as
@@ -139,6 +140,11 @@ ENV_ALIASES = {
 }
 
 
+def gymnasium_id(env_id: str) -> str:
+    """The id that `env_id` trains as: an article's id is mapped (ENV_ALIASES); any other id is itself."""
+    return ENV_ALIASES.get(env_id, env_id)
+
+
 class MissingPackage(ImportError):
     """A task's simulator is not installed (or not importable): reported as one line naming the package."""
 
@@ -176,7 +182,7 @@ def import_mujoco(env_id: str):
 
 def resolve_env_id(env_id: str) -> str:
     """The gymnasium id for `env_id` (an article id is mapped); ValueError naming --env-id if it is unknown."""
-    env_id = ENV_ALIASES.get(env_id, env_id)
+    env_id = gymnasium_id(env_id)
     register(env_id)
     try:
         gym.spec(env_id)
@@ -189,27 +195,57 @@ def resolve_env_id(env_id: str) -> str:
 
 
 def task_settings(env_id: str) -> dict:
-    """The study's settings for a task (none for a task outside the study)."""
-    return STUDY_SETTINGS.get(env_id, {})
+    """The study's settings for a task (none for a task outside the study), a copy that a run may change."""
+    return copy.deepcopy(STUDY_SETTINGS.get(env_id, {}))
 
 
-def settings_table(defaults: dict) -> str:
-    """The settings of the tasks in TASK_GROUPS, group by group, as text (ppo_clip.py --help); `defaults` are Args'
-    fields, which hold where a task says nothing."""
-    columns = {"total_timesteps": "T", "num_envs": "envs", "num_steps": "steps", "minibatch_size": "batch",
-               "update_epochs": "epochs", "gamma": "gamma", "gae_lambda": "lambda", "learning_rate": "lr",
-               "lr_schedule": "lr decay", "clip_init": "clip0"}
-    width = {key: 12 if key == "learning_rate" else 9 for key in columns}  # the Zoo's rates: 9.80828e-05
+# The settings that ppo_clip.py --help shows as the columns of its table of the tasks, and their headers.
+TABLE_COLUMNS = {"total_timesteps": "T", "num_envs": "envs", "num_steps": "steps", "minibatch_size": "batch",
+                 "update_epochs": "epochs", "gamma": "gamma", "gae_lambda": "lambda", "learning_rate": "lr",
+                 "lr_schedule": "lr decay", "clip_init": "clip0"}
+
+
+def settings_help(defaults: dict) -> str:
+    """The settings of the tasks in TASK_GROUPS as text (ppo_clip.py --help): a table of TABLE_COLUMNS, group by
+    group, then for each task the flags of its other settings that differ from `defaults` (Args' fields, which hold
+    where a task says nothing)."""
+    width = {key: 12 if key == "learning_rate" else 9 for key in TABLE_COLUMNS}  # the Zoo's rates: 9.80828e-05
 
     def row(name, values: dict) -> str:
         return f"    {name:<25}" + "".join(f"{values[key]:>{width[key]}{'' if isinstance(values[key], str) else 'g'}}"
-                                          for key in columns)
+                                          for key in TABLE_COLUMNS)
 
-    rows = [row("task", columns)]
+    lines = ["The tasks' settings, by group (T: total timesteps; steps: per env per rollout; batch: minibatch size; "
+             "lr decay: --lr-schedule; clip0: --clip-init):", row("task", TABLE_COLUMNS)]
     for group, env_ids in TASK_GROUPS.items():
-        rows.append(f"  {group}" + (f" ({EXTENSIONS[group]})" if group in EXTENSIONS else "") + ":")
-        rows += [row(env_id, {**defaults, **task_settings(env_id)}) for env_id in env_ids]
-    return "\n".join(rows)
+        lines.append(f"  {group}" + (f" ({EXTENSIONS[group]})" if group in EXTENSIONS else "") + ":")
+        lines += [row(env_id, {**defaults, **task_settings(env_id)}) for env_id in env_ids]
+    lines += ["", "Their other settings, as the flags that give them (the defaults hold for the rest):"]
+    for env_id in study_tasks(extensions=True):
+        flags = [flag(key, value) for key, value in task_settings(env_id).items()
+                 if key not in TABLE_COLUMNS and value != defaults[key]]
+        line = f"  {env_id}:"
+        for text in flags:  # wrapped between flags, never inside one
+            if len(line) + len(text) >= 118:
+                lines.append(line)
+                line = "    "
+            line += " " + text
+        lines += [line] if flags else []
+    return "\n".join(lines)
+
+
+def flag(key: str, value=None) -> str:
+    """The flag of a setting (--num-envs for the field num_envs) and, with a value, the flag that sets it to that:
+    --normalize, --no-ortho-init, --net-arch 256,256, --ent-coef 0.01."""
+    name = "--" + key.replace("_", "-")
+    if isinstance(value, bool):
+        return name if value else "--no-" + name[2:]
+    return name if value is None else f"{name} {shown(value)}"
+
+
+def shown(value) -> str:
+    """A setting's value as its flag takes it: layer sizes 64,64 (none: no hidden layers)."""
+    return (",".join(map(str, value)) or "none") if isinstance(value, list) else str(value)
 
 
 def check_spaces(observation_space: gym.Space, action_space: gym.Space, env_id: str, pixels: bool) -> None:
@@ -435,18 +471,18 @@ def make_vec_env(args, num_envs: int, vector_env: str = "sync", env_state: bytes
     """
     if env_state is not None:
         sub_envs = pickle.loads(env_state)
-        envs = SyncVectorEnv([lambda env=env: env for env in sub_envs], autoreset_mode=AutoresetMode.SAME_STEP)
+        vec_env = SyncVectorEnv([lambda env=env: env for env in sub_envs], autoreset_mode=AutoresetMode.SAME_STEP)
     else:
         vector_cls = SyncVectorEnv if vector_env == "sync" else AsyncVectorEnv
         env_fns = [make_env(args.env_id, args.time_feature, args.pixels, args.max_episode_steps, video_dir,
                             video_episodes) for _ in range(num_envs)]
-        envs = vector_cls(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
-    return VecNormalize(envs, args.gamma) if args.normalize else envs
+        vec_env = vector_cls(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
+    return VecNormalize(vec_env, args.gamma) if args.normalize else vec_env
 
 
-def base_vector_env(envs):
+def base_vector_env(vec_env):
     """The SyncVectorEnv / AsyncVectorEnv under VecNormalize."""
-    return envs.env if isinstance(envs, VecNormalize) else envs
+    return vec_env.env if isinstance(vec_env, VecNormalize) else vec_env
 
 
 # Environments whose whole state is plain Python and numpy, so that a pickle restores them mid-episode in another
@@ -491,13 +527,13 @@ def restore_mujoco_env(env_class, args, kwargs, attributes: dict, physics: np.nd
     return env
 
 
-def env_state(envs) -> bytes | None:
+def env_state(vec_env) -> bytes | None:
     """The sub-envs pickled mid-episode, or None when their state cannot be captured.
 
     That needs a SyncVectorEnv (async sub-envs live in other processes) and envs from PICKLABLE_ENV_MODULES or MuJoCo
     envs; a resumed run of any other task starts new episodes instead of continuing the interrupted ones.
     """
-    vector = base_vector_env(envs)
+    vector = base_vector_env(vec_env)
     if not isinstance(vector, SyncVectorEnv) or not all(
         type(env.unwrapped).__module__.startswith(PICKLABLE_ENV_MODULES) or is_mujoco_env(env.unwrapped)
         for env in vector.envs

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
@@ -31,10 +32,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import envs as env_lib
+import envs
 import runs
-from runs import setting
-from schedules import SCHEDULES, make_clip_schedule
+from runs import sde_sample_freq, setting
+from schedules import SCHEDULES, clip_end_help, make_clip_schedule
 
 # ==== 1. Args ==================================================================================================
 
@@ -52,14 +53,13 @@ class Args(runs.RunOptions):
     env_id: str = setting(TASK, "CartPole-v1", "gymnasium id; the tasks listed below get their settings")
     clip_schedule: str = setting(TASK, "constant", "how ε changes during training", choices=SCHEDULES)
     clip_init: float = setting(TASK, 0.2, "initial clip range ε0", low=0, low_open=True)
-    clip_end: float | None = setting(TASK, None, "linear, exponential, zshape: final ε_end (default: 0; zshape 0.1)",
-                                     kind="float", low=0)
+    clip_end: float | None = setting(TASK, None, clip_end_help, low=0)  # its help names each strategy's default
     clip_alpha: float = setting(TASK, 0.99, "exponential: α per 1% of training", low=0, high=1, low_open=True)
     clip_window: int = setting(TASK, 5, "movavg: window length n", low=1)
     clip_lower: float = setting(TASK, 0.1, "movavg: lower bound ε_lb", low=0)
-    clip_upper: float | None = setting(TASK, None, "movavg: upper bound ε_ub (default: ε0)", kind="float", low=0)
-    clip_feed: str = setting(TASK, "last-minibatch", "movavg: the mean |r - 1| fed to the window after each update, "
-                             "over its last minibatch (the authors' code) or last epoch", choices=CLIP_FEEDS)
+    clip_upper: float | None = setting(TASK, None, "movavg: upper bound ε_ub (default: ε0)", low=0)
+    clip_feed: Literal[tuple(CLIP_FEEDS)] = setting(TASK, "last-minibatch", "movavg: mean |r - 1| fed to the window "
+                                                    "after an update: over its last minibatch (authors' code) or epoch")
     truncation_bootstrap: bool = setting(TASK, True, "bootstrap a time limit from V(final obs); --no-truncation-"
                                          "bootstrap: as a termination, as the study's SB3 (< 1.4.0) did, in run "
                                          f"directories ending in {runs.NO_BOOTSTRAP_SUFFIX}")
@@ -71,20 +71,20 @@ class Args(runs.RunOptions):
     minibatch_size: int = setting(PPO, 64, "samples per gradient step", low=1)
     update_epochs: int = setting(PPO, 10, "epochs K over each rollout", low=1)
     learning_rate: float = setting(PPO, 3e-4, "Adam step size", low=0, low_open=True)
-    lr_schedule: str = setting(PPO, "constant", "linear: decays to 0 with t/T", choices=("constant", "linear"))
+    lr_schedule: Literal["constant", "linear"] = setting(PPO, "constant", "linear: decays to 0 with t/T")
     gamma: float = setting(PPO, 0.99, "discount γ", low=0, high=1)
     gae_lambda: float = setting(PPO, 0.95, "GAE λ", low=0, high=1)
     ent_coef: float = setting(PPO, 0.0, "entropy bonus coefficient c_e", low=0)
     vf_coef: float = setting(PPO, 0.5, "value loss coefficient c_v", low=0)
     max_grad_norm: float = setting(PPO, 0.5, "global gradient-norm clip", low=0, low_open=True)
 
-    net_arch: tuple = setting(MODEL, (64, 64), "hidden layers of the policy and value MLPs", kind="layers")
-    activation: str = setting(MODEL, "tanh", "hidden activation", choices=("tanh", "relu"))
+    net_arch: list[int] = setting(MODEL, [64, 64], "hidden layers of the policy and value MLPs")
+    activation: Literal["tanh", "relu"] = setting(MODEL, "tanh", "hidden activation")
     ortho_init: bool = setting(MODEL, True, "orthogonal initialisation")
     log_std_init: float = setting(MODEL, 0.0, "initial log std of Gaussian actions (or of gSDE's noise weights)")
     use_sde: bool = setting(MODEL, False, "generalized state-dependent exploration (gSDE), not the diagonal Gaussian")
-    sde_sample_freq: int = setting(MODEL, -1, "gSDE: new noise every N steps; -1: once a rollout", kind="sde_freq")
-    max_episode_steps: int | None = setting(MODEL, None, "episode time limit (default: the env's)", kind="int", low=1)
+    sde_sample_freq: int = setting(MODEL, -1, "gSDE: new noise every N steps; -1: per rollout", parser=sde_sample_freq)
+    max_episode_steps: int | None = setting(MODEL, None, "episode time limit (default: the env's)", low=1)
     pixels: bool = setting(MODEL, False, "RGB observations: 64x64, grayscale, 4 stacked frames, Nature-CNN")
     normalize: bool = setting(MODEL, False, "running observation normalisation and reward scaling")
     time_feature: bool = setting(MODEL, False, "append the remaining-time feature 1 - k/K to observations")
@@ -308,13 +308,13 @@ class RolloutBuffer:
             return torch.zeros((num_steps, num_envs, *shape), dtype=dtype, device=device)
 
         discrete = isinstance(action_space, gym.spaces.Discrete)
-        self.obs = zeros(*observation_space.shape, dtype=env_lib.obs_dtype(observation_space.dtype))
+        self.obs = zeros(*observation_space.shape, dtype=envs.obs_dtype(observation_space.dtype))
         self.actions = zeros(dtype=torch.long) if discrete else zeros(*action_space.shape)
         self.logprobs, self.rewards, self.dones, self.values, self.final_values = (zeros() for _ in range(5))
         self.last_values = torch.zeros(num_envs, device=device)  # V(s) of the observation after the last step
 
 
-def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, global_step: int, device,
+def collect_rollout(vec_env, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, global_step: int, device,
                     sde_sample_freq: int = -1, truncation_bootstrap: bool = True):
     """Fill `buffer` with num_steps steps of every env. Returns the next observation and the finished episodes,
     (global_step at their end, raw return, length).
@@ -339,17 +339,17 @@ def collect_rollout(envs, agent, buffer: RolloutBuffer, next_obs: torch.Tensor, 
             buffer.logprobs[step] = dist.log_prob(actions)
             buffer.values[step] = values
 
-        obs, rewards, terminations, truncations, infos = envs.step(env_lib.env_actions(actions,
-                                                                                       envs.single_action_space))
+        obs, rewards, terminations, truncations, infos = vec_env.step(
+            envs.env_actions(actions, vec_env.single_action_space))
         buffer.rewards[step] = torch.as_tensor(rewards, dtype=torch.float32, device=device)
         buffer.dones[step] = torch.as_tensor(terminations | truncations, dtype=torch.float32, device=device)
         truncated = np.flatnonzero(truncations & ~terminations)  # a termination wins when both are set
         if truncation_bootstrap and len(truncated):
-            final_obs = env_lib.obs_to_tensor(np.stack(infos["final_obs"][truncated]), device)
+            final_obs = envs.obs_to_tensor(np.stack(infos["final_obs"][truncated]), device)
             with torch.inference_mode():
                 buffer.final_values[step, truncated] = agent.value(final_obs)
-        episodes += [(global_step, ret, length) for _, ret, length in env_lib.finished_episodes(infos)]
-        next_obs = env_lib.obs_to_tensor(obs, device)
+        episodes += [(global_step, ret, length) for _, ret, length in envs.finished_episodes(infos)]
+        next_obs = envs.obs_to_tensor(obs, device)
 
     with torch.inference_mode():
         buffer.last_values[:] = agent.value(next_obs)
@@ -495,22 +495,22 @@ def train(args: Args, run: runs.Run) -> dict:
     batch_size = args.num_envs * args.num_steps
     num_iterations = -(-args.total_timesteps // batch_size)  # at least T steps, as Stable-Baselines3
 
-    envs = env_lib.make_vec_env(args, args.num_envs, args.vector_env, run.env_state)
-    agent = make_agent(args, envs.single_observation_space, envs.single_action_space, device)
+    vec_env = envs.make_vec_env(args, args.num_envs, args.vector_env, run.env_state)
+    agent = make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, device)
     optimizer = make_optimizer(agent, args)
     schedule = make_clip_schedule(args)
     loss_function = runs.compiled(minibatch_loss) if args.compile else minibatch_loss
-    buffer = RolloutBuffer(args.num_steps, args.num_envs, envs.single_observation_space, envs.single_action_space,
-                           device)
+    buffer = RolloutBuffer(args.num_steps, args.num_envs, vec_env.single_observation_space,
+                           vec_env.single_action_space, device)
 
     # A new run resets the envs; a resumed one continues from its checkpoint. Either way `with` closes the envs and
     # the logs, and Ctrl-C (or SIGTERM) ends the loop after the iteration under way.
-    with run.start(envs, agent, optimizer, schedule, device, num_iterations * batch_size) as (global_step, iteration,
+    with run.start(vec_env, agent, optimizer, schedule, device, num_iterations * batch_size) as (global_step, iteration,
                                                                                               next_obs):
         while iteration < num_iterations:
             iteration += 1
             # Rollout: n_envs × n_steps transitions with the current policy, which is π_θold for this update.
-            next_obs, episodes = collect_rollout(envs, agent, buffer, next_obs, global_step, device,
+            next_obs, episodes = collect_rollout(vec_env, agent, buffer, next_obs, global_step, device,
                                                  args.sde_sample_freq, args.truncation_bootstrap)
             global_step += batch_size
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -22,6 +23,7 @@ import shutil
 import signal
 import sys
 import time
+import typing
 from collections import deque
 from importlib import metadata
 from pathlib import Path
@@ -32,7 +34,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-import envs as env_lib
+import envs
 import schedules
 
 CHECKPOINT_FORMAT = "ppo_clip/1"
@@ -47,7 +49,6 @@ EPISODE_COLUMNS = ("global_step", "return", "length")
 UPDATE_COLUMNS = ("global_step", "clip_range", "learning_rate", "policy_loss", "value_loss", "entropy", "approx_kl",
                   "clipfrac", "ratio_deviation", "ratio_deviation_last_minibatch", "explained_variance", "action_std")
 
-
 RUNNING_GROUP = "run directory, evaluation, hardware"  # the fields of Args that say how to run, not what
 
 
@@ -55,18 +56,33 @@ class UsageError(Exception):
     """A bad input: reported as one line naming the flag or file, before anything on disk is touched."""
 
 
-def setting(group: str, default, help: str, **parse):
-    """A field of ppo_clip.Args: its default, its --help line and how build_parser parses the flag (kind: int, float,
-    layers, sde_freq, path, bool; low, high, low_open: the allowed range; choices; action: store_true)."""
-    return dataclasses.field(default=default, metadata={"group": group, "help": help, **parse})
+def setting(group: str, default, help, **parse):
+    """A field of ppo_clip.Args, typed by its annotation (its flag parses X | None as X, Literal[...] as one of its
+    values, bool as --flag/--no-flag, list[int] as 64,64). `help`: the --help line, or a function that gives it when
+    --help is built. `parse`: what the type cannot say: low, high, low_open (the range, which every instance checks:
+    RunOptions.__post_init__), choices (a registry that grows at run time), parser (values that no type describes),
+    action="store_true" (no --no- flag)."""
+    metadata = {"group": group, "help": help, **parse}
+    if isinstance(default, list):  # each instance gets its own list
+        return dataclasses.field(default_factory=lambda: list(default), metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+@functools.cache
+def field_types(args_class) -> dict:
+    """Each field's type, from its annotation, with X | None as X."""
+    kinds = typing.get_type_hints(args_class)
+    for name, kind in kinds.items():
+        if type(None) in typing.get_args(kind):
+            (kinds[name],) = (arg for arg in typing.get_args(kind) if arg is not type(None))
+    return kinds
 
 
 @dataclasses.dataclass
 class RunOptions:
     """The flags that say how to run, not what: ppo_clip.Args inherits them; they are not saved with the run."""
 
-    run_dir: str | None = setting(RUNNING_GROUP, None, "where the run is written (default: runs/ENV__SCHEDULE__SEED)",
-                                  kind="path")
+    run_dir: Path | None = setting(RUNNING_GROUP, None, "where the run is written (default: runs/ENV__SCHEDULE__SEED)")
     resume: bool = setting(RUNNING_GROUP, False, "continue the interrupted run in --run-dir", action="store_true")
     overwrite: bool = setting(RUNNING_GROUP, False, "replace a run already in --run-dir", action="store_true")
     checkpoint_interval: float = setting(RUNNING_GROUP, 300.0, "seconds between checkpoints; 0 writes one every "
@@ -75,19 +91,31 @@ class RunOptions:
                                  "it", low=0)
     capture_video: bool = setting(RUNNING_GROUP, False, "record the evaluation episodes as MP4 files in "
                                   "RUN_DIR/videos (works headless)", action="store_true")
-    checkpoint: str | None = setting(RUNNING_GROUP, None, "with --eval-only: the checkpoint to evaluate", kind="path")
+    checkpoint: Path | None = setting(RUNNING_GROUP, None, "with --eval-only: the checkpoint to evaluate")
     eval_only: bool = setting(RUNNING_GROUP, False, "evaluate --checkpoint and exit, without training",
                               action="store_true")
     device: str = setting(RUNNING_GROUP, "cpu", "torch device: cpu, cuda, cuda:N or auto (cpu is the fastest for "
                           "these small networks)")
     torch_threads: int = setting(RUNNING_GROUP, 1, "torch CPU threads", low=1)
-    vector_env: str = setting(RUNNING_GROUP, "sync", "step the envs in this process or one process each",
-                              choices=("sync", "async"))
+    vector_env: typing.Literal["sync", "async"] = setting(RUNNING_GROUP, "sync", "step the envs in this process or one "
+                                                   "process each")
     compile: bool = setting(RUNNING_GROUP, False, "torch.compile the minibatch loss and its backward pass: about "
                             "15-25% faster gradient steps for the MLP tasks on a CPU, after 20-60 s of compilation",
                             action="store_true")
-    progress: bool | None = setting(RUNNING_GROUP, None, "show a progress bar (default: when stderr is a terminal)",
-                                    kind="bool")
+    progress: bool | None = setting(RUNNING_GROUP, None, "show a progress bar (default: when stderr is a terminal)")
+
+    def __post_init__(self):
+        """Each field in its declared range, and whole where it is an int, however the settings were made (flags, a
+        resumed run's config, code): ValueError naming the flag."""
+        for field in (field for field in dataclasses.fields(self) if getattr(self, field.name) is not None):
+            value, meta, name = getattr(self, field.name), field.metadata, envs.flag(field.name)
+            if field_types(type(self))[field.name] is int and value != int(value):
+                raise ValueError(f"{name} must be an integer, got {value}")
+            low, high, low_open = meta.get("low"), meta.get("high"), meta.get("low_open", False)
+            if low is not None and (value < low or (low_open and value == low)):
+                raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value}")
+            if high is not None and value > high:
+                raise ValueError(f"{name} must be <= {high}, got {value}")
 
 
 # ==============================================================================================================
@@ -100,35 +128,29 @@ class Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def number(kind, low=None, high=None, low_open=False):
-    """An argparse type for an int or float in a range; ints accept 1e6 and 100_000."""
+def number(kind):
+    """An argparse type for an int or a float (ints accept 1e6 and 100_000); RunOptions checks the range."""
 
     def parse(text):
         try:
             value = float(text.replace("_", ""))
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if kind is int:
-            if value != int(value):
-                raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
-            value = int(value)
-        if low is not None and (value < low or (low_open and value == low)):
-            raise argparse.ArgumentTypeError(f"must be {'>' if low_open else '>='} {low}, got {text!r}")
-        if high is not None and value > high:
-            raise argparse.ArgumentTypeError(f"must be <= {high}, got {text!r}")
-        return value
+        if kind is int and value != int(value):
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
+        return kind(value)
 
     return parse
 
 
 def layer_sizes(text):
-    """'64,64' → (64, 64); 'none' → () (the heads read the features directly, as for the CNN)."""
+    """'64,64' → [64, 64]; 'none' → [] (the heads read the features directly, as for the CNN)."""
     if text.strip().lower() in ("", "none"):
-        return ()
+        return []
     try:
-        sizes = tuple(int(size) for size in text.split(","))
+        sizes = [int(size) for size in text.split(",")]
     except ValueError:
-        sizes = (0,)
+        sizes = [0]
     if min(sizes) < 1:
         raise argparse.ArgumentTypeError(f"expected comma-separated positive layer sizes such as 64,64, or none; "
                                          f"got {text!r}")
@@ -142,8 +164,7 @@ def sde_sample_freq(text):
     return value
 
 
-PARSERS = {"int": number(int), "float": number(float), "layers": layer_sizes, "sde_freq": sde_sample_freq,
-           "path": Path, "str": str}
+PARSERS = {int: number(int), float: number(float), list: layer_sizes, Path: Path, str: str}
 
 
 def run_fields(args_class) -> list[str]:
@@ -152,53 +173,38 @@ def run_fields(args_class) -> list[str]:
 
 
 def build_parser(args_class) -> Parser:
-    """One flag per field of `args_class` (--num-envs for num_envs), in its groups, with the field's help line.
+    """One flag per field of `args_class` (--num-envs for num_envs), of its annotation's type, with its help line.
 
     The flags of the run's settings default to None, which `resolve_args` reads as "the task's study setting, else
     the field's default"; the flags of how to run it default to the field's default.
     """
-    task_keys = {key for settings in env_lib.STUDY_SETTINGS.values() for key in settings}
+    task_keys = {key for settings in envs.STUDY_SETTINGS.values() for key in settings}
+    defaults = dataclasses.asdict(args_class())
     parser = Parser(
         prog="ppo_clip.py",
         description="PPO-Clip with a time-dependent clipping range. Flags marked 'the study's value' default to the "
         "task's settings in the study (envs.py, docs/method.md), listed below.",
-        epilog="The tasks' settings, by group (T: total timesteps; steps: per env per rollout; batch: "
-        "minibatch size; lr decay: --lr-schedule; clip0: --clip-init):\n"
-        + env_lib.settings_table(dataclasses.asdict(args_class()))
-        + "\nNormalisation: Acrobot, BipedalWalker, the PyBullet and the MuJoCo tasks. PyBullet: time feature, 256,256 "
-        "ReLU nets, gSDE (sample freq 4), log-std init -2, no orthogonal init. CarRacing: pixels through the "
-        "Nature-CNN, gSDE (sample freq 4), log-std init -2, no orthogonal init. Entropy coefficient: LunarLander 0.01, "
-        "BipedalWalker 0.001. MuJoCo (beyond the study): entropy / value-loss / grad-norm coefficients Hopper "
-        "0.00229519 / 0.835671 / 0.7, Walker2d 0.000585045 / 0.871923 / 1, HalfCheetah 0.000401762 / 0.58096 / 0.8; "
-        "Hopper and HalfCheetah: 256,256 ReLU nets, log-std init -2, no orthogonal init.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=envs.settings_help(defaults), formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     groups = {}
     # The run's settings in the order Args declares them, then how to run it (the inherited RunOptions).
     for field in sorted(dataclasses.fields(args_class), key=lambda field: field.metadata["group"] == RUNNING_GROUP):
-        meta = field.metadata
+        meta, kind, default = field.metadata, field_types(args_class)[field.name], defaults[field.name]
         group = groups.get(meta["group"]) or groups.setdefault(meta["group"], parser.add_argument_group(meta["group"]))
-        default = field.default
-        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
-        if field.name in task_keys:
-            note = f"(default: the study's value for --env-id; otherwise {shown})"
+        shown = envs.shown(default)
+        note = (f"(default: the study's value for --env-id; otherwise {shown})" if field.name in task_keys
+                else "" if default is None or meta.get("action") == "store_true" else f"(default: {shown})")
+        help_line = meta["help"]() if callable(meta["help"]) else meta["help"]
+        kwargs = {"help": f"{help_line} {note}".strip().replace("%", "%%")}
+        if kind is bool:
+            kwargs["action"] = meta.get("action", argparse.BooleanOptionalAction)
         else:
-            note = "" if default is None or meta.get("action") == "store_true" else f"(default: {shown})"
-        kwargs = {"help": f"{meta['help']} {note}".strip().replace("%", "%%")}
-        if meta.get("action") == "store_true":
-            kwargs["action"] = "store_true"
-        elif isinstance(default, bool) or meta.get("kind") == "bool":
-            kwargs["action"] = argparse.BooleanOptionalAction
-        else:
-            kind = meta.get("kind") or type(default).__name__
-            kwargs["type"] = (number({"int": int, "float": float}[kind], meta.get("low"), meta.get("high"),
-                                     meta.get("low_open", False)) if "low" in meta or "high" in meta
-                              else PARSERS[kind])
-            if "choices" in meta:
-                kwargs["choices"] = meta["choices"]
+            literal = typing.get_args(kind) if typing.get_origin(kind) is typing.Literal else None
+            kwargs.update(type=str if literal else meta.get("parser") or PARSERS[typing.get_origin(kind) or kind],
+                          choices=literal or meta.get("choices"))
         if meta["group"] == RUNNING_GROUP:
             kwargs["default"] = default
-        group.add_argument("--" + field.name.replace("_", "-"), dest=field.name, **kwargs)
+        group.add_argument(envs.flag(field.name), dest=field.name, **kwargs)
     return parser
 
 
@@ -214,12 +220,10 @@ def running_options(args_class, options: argparse.Namespace) -> dict:
 
 
 def given_settings(args_class, options: argparse.Namespace) -> dict:
-    """The run settings given on the command line, with an article's task id mapped and layer sizes as a list."""
+    """The run settings given on the command line, with an article's task id mapped."""
     given = {key: getattr(options, key) for key in run_fields(args_class) if getattr(options, key) is not None}
     if "env_id" in given:
-        given["env_id"] = env_lib.ENV_ALIASES.get(given["env_id"], given["env_id"])
-    if "net_arch" in given:
-        given["net_arch"] = list(given["net_arch"])
+        given["env_id"] = envs.gymnasium_id(given["env_id"])
     return given
 
 
@@ -227,13 +231,9 @@ def resolve_args(args_class, options: argparse.Namespace):
     """The run's settings: given flags over the task's study settings over the field defaults, validated."""
     given = given_settings(args_class, options)
     try:
-        env_id = env_lib.resolve_env_id(given.get("env_id", args_class.env_id))
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    args = args_class(**{**env_lib.task_settings(env_id), **given, "env_id": env_id,
-                         **running_options(args_class, options)})
-    args.net_arch = list(args.net_arch)
-    try:
+        env_id = envs.resolve_env_id(given.get("env_id", args_class.env_id))
+        args = args_class(**{**envs.task_settings(env_id), **given, "env_id": env_id,
+                             **running_options(args_class, options)})
         schedule = schedules.make_clip_schedule(args)
     except ValueError as error:
         raise UsageError(str(error)) from None
@@ -252,7 +252,7 @@ def resolve_args(args_class, options: argparse.Namespace):
                          f"{', '.join(map(str, nearby_divisors(batch_size, args.minibatch_size)))}")
     probe = gym.make(env_id)
     try:
-        env_lib.check_spaces(probe.observation_space, probe.action_space, env_id, args.pixels)
+        envs.check_spaces(probe.observation_space, probe.action_space, env_id, args.pixels)
     except ValueError as error:
         raise UsageError(str(error)) from None
     finally:
@@ -346,7 +346,7 @@ def load_checkpoint(path: Path, flag: str) -> dict:
 def default_run_dir(env_id: str, schedule: str, seed: int, truncation_bootstrap: bool | None = None) -> Path:
     """runs/ENV__SCHEDULE__SEED, and NO_BOOTSTRAP_SUFFIX for the study's time-limit handling."""
     suffix = NO_BOOTSTRAP_SUFFIX if truncation_bootstrap is False else ""
-    return Path("runs") / f"{env_lib.ENV_ALIASES.get(env_id, env_id)}__{schedule}__{seed}{suffix}"
+    return Path("runs") / f"{envs.gymnasium_id(env_id)}__{schedule}__{seed}{suffix}"
 
 
 def run_files(run_dir: Path) -> list[str]:
@@ -426,26 +426,27 @@ class StopRequest:
 class Run:
     """One run directory while train() runs: its start (fresh or from a checkpoint), logs, checkpoints and end.
 
-        with run.start(envs, agent, optimizer, schedule, device, total_steps) as (global_step, iteration, next_obs):
+        with run.start(vec_env, agent, optimizer, schedule, device, total_steps) as (global_step, iteration, next_obs):
             ... run.log(...) ... run.checkpoint_if_due(...) ...
             return run.finish(...)
     """
 
     def __init__(self, args, run_dir: Path, checkpoint: dict | None = None):
         self.args, self.run_dir, self.checkpoint = args, run_dir, checkpoint
-        self.env_state = None  # the sub-envs pickled mid-episode, to continue them (env_lib.env_state)
+        self.env_state = None  # the sub-envs pickled mid-episode, to continue them (envs.env_state)
         if checkpoint is not None and checkpoint.get("env_state") is not None:
             self.env_state = checkpoint["env_state"].numpy().tobytes()
 
-    def start(self, envs, agent, optimizer, schedule, device, total_steps: int) -> Run:
+    def start(self, vec_env, agent, optimizer, schedule, device, total_steps: int) -> Run:
         """A new run resets the envs; a resumed one restores the weights, the optimizer, movavg's window, the RNG,
         the normalisation statistics and, where they could be saved, the envs mid-episode."""
-        self.envs, self.agent, self.optimizer, self.schedule, self.device = envs, agent, optimizer, schedule, device
+        self.vec_env, self.agent, self.optimizer, self.schedule = vec_env, agent, optimizer, schedule
+        self.device = device
         args, checkpoint = self.args, self.checkpoint
         self.global_step, self.iteration = 0, 0
         if checkpoint is None:
-            obs, _ = envs.reset(seed=args.seed)
-            self.next_obs = env_lib.obs_to_tensor(obs, device)
+            obs, _ = vec_env.reset(seed=args.seed)
+            self.next_obs = envs.obs_to_tensor(obs, device)
         else:
             agent.load_state_dict(checkpoint["agent"])
             optimizer.load_state_dict(checkpoint["optimizer"])
@@ -455,12 +456,12 @@ class Run:
                 torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
             self.global_step, self.iteration = checkpoint["global_step"], checkpoint["iteration"]
             if args.normalize:  # before any reset, so that the first observations see the saved statistics
-                envs.load_state_dict(checkpoint["normalization"])
+                vec_env.load_state_dict(checkpoint["normalization"])
             if self.env_state is not None:  # the envs continue their episodes exactly where they were
                 self.next_obs = checkpoint["next_obs"].to(device)
             else:  # the envs could not be saved: new episodes, seeded from the run's seed and the step
-                obs, _ = envs.reset(seed=args.seed + self.global_step)  # (this also zeroes the discounted returns)
-                self.next_obs = env_lib.obs_to_tensor(obs, device)
+                obs, _ = vec_env.reset(seed=args.seed + self.global_step)  # (this also zeroes the discounted returns)
+                self.next_obs = envs.obs_to_tensor(obs, device)
 
         self.writer = SummaryWriter(str(self.run_dir), purge_step=self.global_step + 1 if checkpoint else None)
         if checkpoint is None:
@@ -490,7 +491,7 @@ class Run:
         self.writer.close()
         self.episodes_file.close()
         self.updates_file.close()
-        self.envs.close()
+        self.vec_env.close()
 
     @property
     def stop_requested(self) -> bool:
@@ -531,10 +532,10 @@ class Run:
             "global_step": global_step, "iteration": iteration,
             "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
             "schedule": self.schedule.state_dict(),
-            "normalization": self.envs.state_dict() if self.args.normalize else None,
+            "normalization": self.vec_env.state_dict() if self.args.normalize else None,
             "torch_rng": torch.get_rng_state(), "next_obs": next_obs.cpu(),
             "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
-            "env_state": pack_bytes(env_lib.env_state(self.envs)),
+            "env_state": pack_bytes(envs.env_state(self.vec_env)),
             "train_seconds": self.train_seconds + time.time() - self.start_time,
             "sessions": self.sessions,
         }
@@ -592,20 +593,20 @@ def evaluate(state: dict, args_class, make_agent, episodes: int, device: torch.d
     `make_agent(args, observation_space, action_space, device)` builds the network that the weights go into.
     """
     args = args_class(**state["config"])
-    envs = env_lib.make_vec_env(args, 1, video_dir=video_dir, video_episodes=episodes)
+    vec_env = envs.make_vec_env(args, 1, video_dir=video_dir, video_episodes=episodes)
     if args.normalize:
-        envs.load_statistics(state["normalization"])
-        envs.training = False
-    agent = make_agent(args, envs.single_observation_space, envs.single_action_space, device)
+        vec_env.load_statistics(state["normalization"])
+        vec_env.training = False
+    agent = make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, device)
     agent.load_state_dict(state["agent"])
-    obs, _ = envs.reset(seed=args.seed + 1_000_000)
+    obs, _ = vec_env.reset(seed=args.seed + 1_000_000)
     returns = []
     while len(returns) < episodes:
         with torch.no_grad():
-            actions = agent(env_lib.obs_to_tensor(obs, device))[0].mode
-        obs, _, _, _, infos = envs.step(env_lib.env_actions(actions, envs.single_action_space))
-        returns += [ret for _, ret, _ in env_lib.finished_episodes(infos)]
-    envs.close()
+            actions = agent(envs.obs_to_tensor(obs, device))[0].mode
+        obs, _, _, _, infos = vec_env.step(envs.env_actions(actions, vec_env.single_action_space))
+        returns += [ret for _, ret, _ in envs.finished_episodes(infos)]
+    vec_env.close()
     result = {"global_step": state["global_step"], "episodes": len(returns), "mean_return": float(np.mean(returns)),
               "std_return": float(np.std(returns)), "returns": returns}
     print(f"evaluation of {args.env_id} at step {state['global_step']:,}: {len(returns)} episodes, "
@@ -637,6 +638,10 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
     parser = build_parser(args_class)
     try:
         options = parser.parse_args(argv)
+        try:  # the flags of how to run within their ranges, whichever path below reads them
+            RunOptions(**running_options(args_class, options))
+        except ValueError as error:
+            raise UsageError(str(error)) from None
         if options.progress is None:
             options.progress = sys.stderr.isatty()
         if options.checkpoint is not None and not options.eval_only:
@@ -646,7 +651,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             if options.checkpoint is None:
                 raise UsageError("--eval-only needs --checkpoint PATH")
             state = load_checkpoint(options.checkpoint, "--checkpoint")
-            env_lib.register(state["config"]["env_id"])  # a missing simulator: one line, not a traceback
+            envs.register(state["config"]["env_id"])  # a missing simulator: one line, not a traceback
             video_dir = options.checkpoint.parent / "videos" if options.capture_video else None
             evaluate(state, args_class, make_agent, max(options.eval_episodes, 1), device, video_dir)
             return 0
@@ -661,10 +666,10 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
                                                          options.truncation_bootstrap)
             checkpoint = load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
             config = checkpoint["config"] = {**LEGACY_SETTINGS, **checkpoint["config"]}
-            env_lib.register(config["env_id"])
+            envs.register(config["env_id"])
             changed = [key for key, value in given_settings(args_class, options).items() if value != config[key]]
             if changed:
-                flags = ", ".join(f"--{key.replace('_', '-')} (saved: {config[key]})" for key in changed)
+                flags = ", ".join(f"{envs.flag(key)} (saved: {config[key]})" for key in changed)
                 raise UsageError(f"--resume continues a run with its saved settings; these differ: {flags}")
             if checkpoint["finished"]:
                 if options.eval_episodes > 0 and not (run_dir / "eval.json").exists():
@@ -680,7 +685,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             prepare_run_dir(run_dir, options.overwrite)
             (run_dir / "config.json").write_text(json.dumps({**saved_settings(args), "versions": package_versions()},
                                                             indent=2))
-    except (UsageError, env_lib.MissingPackage) as error:
+    except (UsageError, envs.MissingPackage) as error:
         print(f"ppo_clip.py: error: {error}", file=sys.stderr)
         return 2
 

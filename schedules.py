@@ -14,8 +14,9 @@ Only the moving-average strategy has state: a window of recently observed policy
 `observe()` after each update and saved and restored with `state_dict()` / `load_state_dict()`.
 
 `make_clip_schedule(args)` builds the strategy that `args.clip_schedule` names from the run's settings (ppo_clip.Args:
-clip_init, clip_end, clip_alpha, clip_window, clip_lower, clip_upper), through the SCHEDULES registry. Invalid
-parameters raise `ValueError` with a message that names the command-line flag of `ppo_clip.py`.
+clip_init, clip_end, clip_alpha, clip_window, clip_lower, clip_upper), through the SCHEDULES registry. Args checks
+each parameter's range; what no single parameter says (an unknown strategy, movavg's ε_lb above its ε_ub) raises
+`ValueError` here, with a message that names the command-line flag of `ppo_clip.py`.
 
 A new strategy is a subclass of ClipSchedule with `_at(fraction)` (and `from_settings` if it reads more than ε0),
 registered in SCHEDULES: the flag --clip-schedule then offers it (README, "Changing the method").
@@ -65,13 +66,20 @@ class ConstantClip(ClipSchedule):
 class DecayingClip(ClipSchedule):
     """A strategy that falls from ε0 towards a final ε_end (--clip-end); subclasses give the curve, `_at`."""
 
+    default_clip_end = 0.0  # ε_end where --clip-end is not given
+
     def __init__(self, clip_init, clip_end):
         super().__init__(clip_init)
         self.clip_end = clip_end
 
     @classmethod
     def from_settings(cls, args):
-        return cls(args.clip_init, clip_end(args))
+        return cls(args.clip_init, cls.clip_end_of(args))
+
+    @classmethod
+    def clip_end_of(cls, args) -> float:
+        """ε_end: --clip-end, or this strategy's default_clip_end when it is not given."""
+        return cls.default_clip_end if args.clip_end is None else args.clip_end
 
 
 class LinearClip(DecayingClip):
@@ -90,7 +98,7 @@ class ExponentialClip(DecayingClip):
 
     @classmethod
     def from_settings(cls, args):
-        return cls(args.clip_init, clip_end(args), args.clip_alpha)
+        return cls(args.clip_init, cls.clip_end_of(args), args.clip_alpha)
 
     def _at(self, fraction):
         return max(self.alpha ** (100.0 * fraction) * self.clip_init, self.clip_end)
@@ -104,6 +112,8 @@ class ZShapeClip(DecayingClip):
     "starts slowly decaying from an initial value ϵ_0 [...] and finally converges to a final value of ϵ_T");
     the authors' code computes the form used here.
     """
+
+    default_clip_end = 0.1
 
     def _at(self, fraction):
         # (t − T/2) / (T/2) = 2·t/T − 1
@@ -127,7 +137,8 @@ class MovingAverageClip(ClipSchedule):
 
     @classmethod
     def from_settings(cls, args):
-        return cls(args.clip_init, int(args.clip_window), args.clip_lower, clip_upper(args))
+        upper = args.clip_init if args.clip_upper is None else args.clip_upper  # ε_ub defaults to ε0
+        return cls(args.clip_init, int(args.clip_window), args.clip_lower, upper)
 
     def _at(self, fraction):
         return min(max(sum(self.window) / len(self.window), self.lower), self.upper)
@@ -150,34 +161,21 @@ SCHEDULES = {"constant": ConstantClip, "linear": LinearClip, "exponential": Expo
              "movavg": MovingAverageClip}
 
 
-def clip_end(args) -> float:
-    """ε_end: --clip-end, or when it is not given 0.1 for zshape and 0 for the others."""
-    if args.clip_end is not None:
-        return args.clip_end
-    return 0.1 if args.clip_schedule == "zshape" else 0.0
-
-
-def clip_upper(args) -> float:
-    """movavg's ε_ub: --clip-upper, or ε0 when it is not given."""
-    return args.clip_init if args.clip_upper is None else args.clip_upper
+def clip_end_help() -> str:
+    """--clip-end's help line: the registered strategies that read it (DecayingClip's) and their default ε_end."""
+    defaults = {name: cls.default_clip_end for name, cls in SCHEDULES.items() if issubclass(cls, DecayingClip)}
+    usual = DecayingClip.default_clip_end
+    others = "".join(f"; {name} {value:g}" for name, value in defaults.items() if value != usual)
+    return f"{', '.join(defaults)}: final ε_end (default: {usual:g}{others})"
 
 
 def make_clip_schedule(args) -> ClipSchedule:
-    """The strategy `args.clip_schedule` with the run's parameters, validated (ValueError naming the flag)."""
+    """The strategy `args.clip_schedule` with the run's parameters (ValueError naming the flag). Each parameter's
+    range is checked where it is declared, by ppo_clip.Args; what is left is what no single setting says."""
     if args.clip_schedule not in SCHEDULES:
         raise ValueError(f"--clip-schedule must be one of {', '.join(SCHEDULES)}; got {args.clip_schedule!r}")
-    if not args.clip_init > 0:
-        raise ValueError(f"--clip-init must be > 0; got {args.clip_init}")
-    if not clip_end(args) >= 0:
-        raise ValueError(f"--clip-end must be >= 0; got {args.clip_end}")
-    if not 0 < args.clip_alpha <= 1:
-        raise ValueError(f"--clip-alpha must be in (0, 1]; got {args.clip_alpha}")
-    if args.clip_window != int(args.clip_window) or args.clip_window < 1:
-        raise ValueError(f"--clip-window must be an integer >= 1; got {args.clip_window}")
-    if args.clip_schedule == "movavg":
-        if not args.clip_lower >= 0:
-            raise ValueError(f"--clip-lower must be >= 0; got {args.clip_lower}")
-        if args.clip_lower > clip_upper(args):
-            raise ValueError(f"--clip-lower ({args.clip_lower}) must be <= --clip-upper ({clip_upper(args)}; it "
-                             "defaults to --clip-init)")
-    return SCHEDULES[args.clip_schedule].from_settings(args)
+    schedule = SCHEDULES[args.clip_schedule].from_settings(args)
+    if isinstance(schedule, MovingAverageClip) and schedule.lower > schedule.upper:
+        raise ValueError(f"--clip-lower ({schedule.lower}) must be <= --clip-upper ({schedule.upper}; it defaults to "
+                         "--clip-init)")
+    return schedule

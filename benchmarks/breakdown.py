@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from throughput import config_for  # noqa: E402
 
-import envs as env_lib  # noqa: E402
+import envs  # noqa: E402
 import ppo_clip  # noqa: E402
 import runs  # noqa: E402
 
@@ -55,17 +55,17 @@ def kernel_seconds(function) -> float:
 class TimedSteps:
     """A vector env whose step() adds up the time spent in it."""
 
-    def __init__(self, envs):
-        self.envs, self.seconds = envs, 0.0
+    def __init__(self, vec_env):
+        self.vec_env, self.seconds = vec_env, 0.0
 
     def step(self, actions):
         start = time.perf_counter()
-        result = self.envs.step(actions)
+        result = self.vec_env.step(actions)
         self.seconds += time.perf_counter() - start
         return result
 
     def __getattr__(self, name):
-        return getattr(self.envs, name)
+        return getattr(self.vec_env, name)
 
 
 def timed(function, repeats: int) -> float:
@@ -85,16 +85,16 @@ def breakdown(task: str, repeats: int | None, with_compile: bool) -> dict:
     batch_size = config.num_envs * config.num_steps
     repeats = repeats or max(1, 8192 // batch_size)
     device = torch.device("cpu")
-    envs = TimedSteps(env_lib.make_vec_env(config, config.num_envs, "sync"))
-    agent = ppo_clip.make_agent(config, envs.single_observation_space, envs.single_action_space, device)
+    vec_env = TimedSteps(envs.make_vec_env(config, config.num_envs, "sync"))
+    agent = ppo_clip.make_agent(config, vec_env.single_observation_space, vec_env.single_action_space, device)
     optimizer = ppo_clip.make_optimizer(agent, config)
-    buffer = ppo_clip.RolloutBuffer(config.num_steps, config.num_envs, envs.single_observation_space,
-                                    envs.single_action_space, device)
-    obs, _ = envs.reset(seed=config.seed)
-    state = {"next_obs": env_lib.obs_to_tensor(obs, device)}
+    buffer = ppo_clip.RolloutBuffer(config.num_steps, config.num_envs, vec_env.single_observation_space,
+                                    vec_env.single_action_space, device)
+    obs, _ = vec_env.reset(seed=config.seed)
+    state = {"next_obs": envs.obs_to_tensor(obs, device)}
 
     def rollout():
-        state["next_obs"], _ = ppo_clip.collect_rollout(envs, agent, buffer, state["next_obs"], 0, device,
+        state["next_obs"], _ = ppo_clip.collect_rollout(vec_env, agent, buffer, state["next_obs"], 0, device,
                                                         config.sde_sample_freq)
 
     def gae():
@@ -107,7 +107,7 @@ def breakdown(task: str, repeats: int | None, with_compile: bool) -> dict:
                             update_config, loss_function)
 
     seconds = {"rollout": timed(rollout, repeats)}
-    seconds["env_in_rollout"] = envs.seconds / (repeats + 1)  # timed() made one call more than it timed
+    seconds["env_in_rollout"] = vec_env.seconds / (repeats + 1)  # timed() made one call more than it timed
     seconds.update(gae=timed(gae, repeats), update=timed(update, repeats))
     if with_compile:
         loss_function = runs.compiled(ppo_clip.minibatch_loss)
@@ -116,7 +116,7 @@ def breakdown(task: str, repeats: int | None, with_compile: bool) -> dict:
     # Every epoch runs the same kernels on the same shapes: one is profiled (a profile of all of them can take GBs).
     one_epoch = dataclasses.replace(config, update_epochs=1)
     seconds["update_kernels"] = kernel_seconds(lambda: update(update_config=one_epoch)) * config.update_epochs
-    envs.close()
+    vec_env.close()
     seconds["floor"] = seconds["env_in_rollout"] + seconds["rollout_kernels"] + seconds["update_kernels"]
     return {"config": config, "batch_size": batch_size,
             "gradient_steps": config.update_epochs * (batch_size // config.minibatch_size), **seconds}

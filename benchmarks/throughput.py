@@ -93,15 +93,15 @@ def measure_sb3(config, vector_env: str) -> None:
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
-    import envs as env_lib
+    import envs
 
     def make():
-        env_lib.register(config.env_id)
+        envs.register(config.env_id)
         env = Monitor(gym.make(config.env_id))
         if config.time_feature:
             env = TimeFeatureWrapper(env)
         if config.pixels:
-            env = env_lib.pixel_pipeline(env)
+            env = envs.pixel_pipeline(env)
         return env
 
     venv = (DummyVecEnv if vector_env == "sync" else SubprocVecEnv)([make] * config.num_envs)
@@ -127,16 +127,16 @@ def measure_sb3(config, vector_env: str) -> None:
 
 
 def measure_ceiling(config, vector_env: str, gymnasium_classes: bool = False) -> None:
-    import envs as env_lib
+    import envs
 
     if gymnasium_classes:  # the env as gymnasium has it, as SB3 steps it (no faster replacement class)
-        env_lib.FASTER_ENTRY_POINTS.clear()
-    envs = env_lib.make_vec_env(config, config.num_envs, vector_env)
-    envs.action_space.seed(0)
-    envs.reset(seed=0)
+        envs.FASTER_ENTRY_POINTS.clear()
+    vec_env = envs.make_vec_env(config, config.num_envs, vector_env)
+    vec_env.action_space.seed(0)
+    vec_env.reset(seed=0)
     for _ in range(config.total_timesteps // config.num_envs):
-        envs.step(envs.action_space.sample())
-    envs.close()
+        vec_env.step(vec_env.action_space.sample())
+    vec_env.close()
 
 
 def worker(kind: str, task: str, iterations: int, vector_env: str) -> None:
@@ -177,10 +177,10 @@ def gym_spec_replaced(task: str) -> bool:
     """Whether our make_env steps a faster class than gymnasium's own for this task (CarRacing)."""
     import gymnasium as gym
 
-    import envs as env_lib
+    import envs
 
-    env_lib.register(task)
-    return env_lib.env_spec(task).entry_point != gym.spec(task).entry_point
+    envs.register(task)
+    return envs.env_spec(task).entry_point != gym.spec(task).entry_point
 
 
 def spread(values: list[float]) -> str:

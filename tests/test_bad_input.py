@@ -1,6 +1,8 @@
 """Bad inputs exit non-zero with one line naming the flag or file and what is allowed, and touch nothing on disk."""
 
+import dataclasses
 import json
+import typing
 
 import pytest
 import torch
@@ -8,11 +10,20 @@ import torch
 import ppo_clip
 import runs
 from conftest import TINY, python
+from ppo_clip import Args
 
 
 @pytest.fixture
 def finished_run(tmp_path):
     run_dir = tmp_path / "finished"
+    assert ppo_clip.main([*TINY, "--run-dir", str(run_dir)]) == 0
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def finished_once(tmp_path_factory):
+    """A finished run for the tests that must leave it as it is."""
+    run_dir = tmp_path_factory.mktemp("bad_input") / "finished"
     assert ppo_clip.main([*TINY, "--run-dir", str(run_dir)]) == 0
     return run_dir
 
@@ -41,18 +52,49 @@ BAD = [
     (["--activation", "gelu"], ["--activation", "tanh", "relu"]),
     (["--clip-feed", "mean"], ["--clip-feed", "last-minibatch", "last-epoch"]),
     (["--env-id", "CarRacing-v3", "--normalize"], ["--pixels", "--normalize", "--no-normalize"]),
+    (["--max-episode-steps", "0"], ["--max-episode-steps", ">= 1"]),
+    (["--torch-threads", "0"], ["--torch-threads", ">= 1"]),
+    (["--eval-only", "--checkpoint", "x.pt", "--eval-episodes", "-1"], ["--eval-episodes", ">= 0"]),
 ]
 
 
 @pytest.mark.parametrize("args, words", BAD, ids=[" ".join(args) for args, _ in BAD])
-def test_bad_input_is_one_line_naming_the_flag(args, words, finished_run, cli):
-    before = snapshot(finished_run)
-    code, out, err = cli(*TINY, "--run-dir", finished_run, "--overwrite", *args)
+def test_bad_input_is_one_line_naming_the_flag(args, words, finished_once, cli):
+    before = snapshot(finished_once)
+    code, out, err = cli(*TINY, "--run-dir", finished_once, "--overwrite", *args)
     assert code != 0
     assert len(err.strip().splitlines()) == 1, err
     for word in words:
         assert word in err
-    assert snapshot(finished_run) == before  # not even --overwrite removed anything
+    assert snapshot(finished_once) == before  # not even --overwrite removed anything
+
+
+def outside(field) -> list:
+    """Values just outside a field's declared range (and a fraction, for an int)."""
+    meta, values = field.metadata, []
+    if "low" in meta:
+        values.append(meta["low"] if meta.get("low_open") else meta["low"] - 1)
+    if "high" in meta:
+        values.append(meta["high"] + 0.5)
+    return values + ([2.5] if typing.get_type_hints(Args)[field.name] in (int, int | None) else [])
+
+
+OUTSIDE = [(field.name, value) for field in dataclasses.fields(Args) for value in outside(field)]
+
+
+@pytest.mark.parametrize("name, value", OUTSIDE, ids=[f"{name}={value}" for name, value in OUTSIDE])
+def test_every_declared_range_is_checked_however_the_settings_are_made(name, value):
+    # Built in code (as report.py and the tests do), from a resumed run's config, or from flags: Args checks it.
+    flag = "--" + name.replace("_", "-")
+    with pytest.raises(ValueError, match=f"^{flag} must be (an integer|[<>]=? )"):
+        Args(**{name: value})
+    with pytest.raises(ValueError, match=f"^{flag} must be "):
+        Args(**{**dataclasses.asdict(Args()), name: value})
+
+
+def test_the_ranges_the_strategies_need_are_declared_on_their_settings():
+    assert {"clip_init", "clip_alpha", "clip_window", "clip_lower", "clip_end",
+                                    "torch_threads", "eval_episodes"} <= {name for name, _ in OUTSIDE}
 
 
 def test_a_finished_run_is_not_overwritten(finished_run, cli):

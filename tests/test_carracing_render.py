@@ -7,7 +7,7 @@ from gymnasium.envs.box2d import car_racing
 from gymnasium.envs.box2d.car_racing import CarRacing
 
 import carracing
-import envs as env_lib
+import envs
 
 pytestmark = pytest.mark.slow  # trains, starts processes or runs the grid
 
@@ -77,6 +77,6 @@ def test_culling_skips_most_polygons():
 
 
 def test_make_env_uses_the_culled_renderer():
-    env = env_lib.make_env("CarRacing-v3")()
+    env = envs.make_env("CarRacing-v3")()
     assert isinstance(env.unwrapped, carracing.CullingCarRacing)
     assert env.spec.id == "CarRacing-v3" and env.spec.max_episode_steps == gym.spec("CarRacing-v3").max_episode_steps

@@ -1,7 +1,10 @@
 """The command line: the study's settings, what a run writes, bad inputs, TensorBoard, determinism, evaluation."""
 
 import csv
+import dataclasses
 import json
+import re
+import typing
 
 import pytest
 import torch
@@ -9,6 +12,7 @@ import torch
 import envs
 import ppo_clip
 import runs
+import schedules
 from conftest import TINY, events, python, read_episodes, resolve
 
 TAGS = [
@@ -59,21 +63,61 @@ def test_each_setting_has_its_own_flag():
                       "ortho_init": True, "log_std_init": 0.0, "normalize": False, "time_feature": False, "seed": 7}
 
 
-@pytest.mark.slow
-def test_help_documents_every_flag():
-    result = python("--help")
-    assert result.returncode == 0
+def as_text(value) -> str:
+    """A value as its flag takes it: layer sizes as 64,64, or none."""
+    return (",".join(map(str, value)) or "none") if isinstance(value, list) else str(value)
+
+
+def as_flag(name, value=None):
+    """The flag of field `name` (and, with a value, the flag that sets it), written out here as the README says."""
+    flag = "--" + name.replace("_", "-")
+    if isinstance(value, bool):
+        return flag if value else "--no-" + flag[2:]
+    return flag if value is None else f"{flag} {as_text(value)}"
+
+
+def test_help_documents_every_setting_as_declared(monkeypatch):
+    monkeypatch.setenv("COLUMNS", "1000")  # --help's lines unwrapped, as argparse wraps them at hyphens too
     parser = runs.build_parser(ppo_clip.Args)
-    for action in parser._actions:
-        for flag in action.option_strings:
-            assert flag in result.stdout
-        assert action.help
-    for flag in ("--env-id", "--clip-schedule", "--clip-init", "--clip-end", "--clip-alpha", "--clip-window",
-                 "--clip-lower", "--clip-upper", "--seed", "--total-timesteps", "--num-envs", "--num-steps",
-                 "--minibatch-size", "--update-epochs", "--learning-rate", "--gamma", "--gae-lambda", "--ent-coef",
-                 "--vf-coef", "--max-grad-norm", "--run-dir", "--device", "--eval-episodes", "--resume", "--overwrite"):
-        assert flag in result.stdout
-    assert "HopperBulletEnv-v0" in result.stdout  # the table of the study's settings
+    actions = {action.dest: action for action in parser._actions}
+    unlisted, text = dict(actions), parser.format_help()
+    defaults, study_keys = ppo_clip.Args(), {key for task in envs.STUDY_SETTINGS.values() for key in task}
+    types = typing.get_type_hints(ppo_clip.Args)
+    for field in dataclasses.fields(ppo_clip.Args):
+        action, default, kind = unlisted.pop(field.name), getattr(defaults, field.name), types[field.name]
+        declared = field.metadata["help"]() if callable(field.metadata["help"]) else field.metadata["help"]
+        shown = action.help.replace("%%", "%")  # as --help prints it
+        assert action.option_strings[0] == as_flag(field.name) and shown.startswith(declared), field.name
+        assert f"{', '.join(action.option_strings)} {action.metavar or ''}".strip() in text, field.name
+        assert shown in text, field.name
+        if field.name in study_keys:
+            assert shown.endswith(f"(default: the study's value for --env-id; otherwise {as_text(default)})")
+        elif default is not None and field.metadata.get("action") != "store_true":
+            assert shown.endswith(f"(default: {as_text(default)})"), field.name
+        if kind is bool:
+            assert action.option_strings[1:] == ([] if field.metadata.get("action") else [as_flag(field.name, False)])
+        elif default is not None:  # the flag parses its default's text back into the default, of the runtime type
+            parsed = getattr(parser.parse_args([as_flag(field.name), as_text(default)]), field.name)
+            assert parsed == default and type(parsed) is type(default), field.name
+        if typing.get_origin(kind) is typing.Literal:
+            assert tuple(action.choices) == typing.get_args(kind), field.name
+    assert actions["clip_schedule"].choices is schedules.SCHEDULES  # the registry, as it is when the flags are parsed
+    assert set(unlisted) == {"help"}  # no flag without a field
+
+
+def test_help_lists_every_task_with_its_settings():
+    epilog = runs.build_parser(ppo_clip.Args).epilog
+    defaults = dataclasses.asdict(ppo_clip.Args())
+    for env_id in envs.study_tasks(extensions=True):
+        settings = {**defaults, **envs.STUDY_SETTINGS[env_id]}
+        [row] = [line.split() for line in epilog.splitlines() if line.startswith(f"    {env_id} ")]
+        assert row == [env_id, *(f"{settings[key]:g}" if isinstance(settings[key], (int, float)) else settings[key]
+                                 for key in envs.TABLE_COLUMNS)]
+        others = [as_flag(key, value) for key, value in envs.STUDY_SETTINGS[env_id].items()
+                  if key not in envs.TABLE_COLUMNS and value != defaults[key]]
+        entry = re.search(rf"^  {re.escape(env_id)}:(.*(?:\n     .*)*)", epilog, re.MULTILINE)
+        assert (" ".join(entry[1].split()) if entry else "") == " ".join(others), env_id
+    assert "Hopper-v5: --normalize --ent-coef 0.00229519 --vf-coef 0.835671 --max-grad-norm 0.7" in epilog
 
 
 @pytest.fixture(scope="module")

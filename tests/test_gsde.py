@@ -96,19 +96,20 @@ class Constant(gym.Env):
 @pytest.mark.parametrize("sample_freq, expected_changes", [(4, [4, 8, 12]), (-1, [])])
 def test_rollout_resamples_every_sample_freq_steps(sample_freq, expected_changes):
     torch.manual_seed(0)
-    envs = gym.vector.SyncVectorEnv([Constant, Constant], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-    agent = ActorCritic(envs.single_observation_space, envs.single_action_space, [8], "tanh", False, 0.0, use_sde=True)
-    obs, _ = envs.reset(seed=0)
-    buffer = RolloutBuffer(16, 2, envs.single_observation_space, envs.single_action_space, "cpu")
-    collect_rollout(envs, agent, buffer, torch.as_tensor(obs), 0, "cpu", sample_freq)
+    vec_env = gym.vector.SyncVectorEnv([Constant, Constant], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    agent = ActorCritic(vec_env.single_observation_space, vec_env.single_action_space, [8], "tanh", False, 0.0,
+                        use_sde=True)
+    obs, _ = vec_env.reset(seed=0)
+    buffer = RolloutBuffer(16, 2, vec_env.single_observation_space, vec_env.single_action_space, "cpu")
+    collect_rollout(vec_env, agent, buffer, torch.as_tensor(obs), 0, "cpu", sample_freq)
     actions = buffer.actions[:, 0]
     changes = [t for t in range(1, 16) if not torch.allclose(actions[t], actions[t - 1])]
     assert changes == expected_changes
     assert not torch.allclose(buffer.actions[0, 0], buffer.actions[0, 1])  # each env has its own matrix
     first = buffer.actions.clone()
-    collect_rollout(envs, agent, buffer, torch.as_tensor(obs), 0, "cpu", sample_freq)
+    collect_rollout(vec_env, agent, buffer, torch.as_tensor(obs), 0, "cpu", sample_freq)
     assert not torch.allclose(buffer.actions[0], first[0])  # and a new one at each rollout start
-    envs.close()
+    vec_env.close()
 
 
 def test_short_hopper_run_with_gsde(tmp_path, cli):

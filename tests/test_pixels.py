@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-import envs as env_lib
+import envs
 import ppo_clip
 from conftest import resolve
 from ppo_clip import ActorCritic, NatureCNN
@@ -17,7 +17,7 @@ from ppo_clip import ActorCritic, NatureCNN
 def frames():
     """Raw RGB frames and pipeline observations of CarRacing, from two envs with the same seed and actions."""
     raw = gym.make("CarRacing-v3")
-    piped = env_lib.pixel_pipeline(gym.make("CarRacing-v3"))
+    piped = envs.pixel_pipeline(gym.make("CarRacing-v3"))
     actions = np.random.default_rng(0).uniform([-1, 0, 0], [1, 1, 0.2], (60, 3)).astype(np.float32)
     raw_frames, observations = [raw.reset(seed=4)[0]], [piped.reset(seed=4)[0]]
     for action in actions:

@@ -1,8 +1,14 @@
-"""The five clipping strategies and the progress t/T they read (docs/method.md)."""
+"""The five clipping strategies and the progress t/T they read (docs/method.md), and a strategy registered at run
+time."""
+
+import csv
+import math
 
 import pytest
 
+import runs
 import schedules
+from conftest import TINY, resolve
 from ppo_clip import Args
 
 SCHEDULES = schedules.SCHEDULES
@@ -122,6 +128,38 @@ def test_invalid_parameters_name_the_flag(kwargs, flag):
         make_clip_schedule(**kwargs)
 
 
-def test_all_five_are_registered():
-    assert list(SCHEDULES) == ["constant", "linear", "exponential", "zshape", "movavg"]
-    assert all(issubclass(cls, schedules.ClipSchedule) for cls in SCHEDULES.values())
+class CosineClip(schedules.DecayingClip):
+    """A strategy registered at run time, as the README shows: ε_end + (ε0 − ε_end)·(1 + cos(π·t/T))/2."""
+
+    default_clip_end = 0.05
+
+    def _at(self, fraction):
+        return self.clip_end + (self.clip_init - self.clip_end) * (1 + math.cos(math.pi * fraction)) / 2
+
+
+def test_a_registered_strategy_is_offered_built_and_trained(monkeypatch, tmp_path, cli):
+    monkeypatch.setitem(SCHEDULES, "cosine", CosineClip)
+    parser = runs.build_parser(Args)
+    [clip_schedule] = [action for action in parser._actions if action.dest == "clip_schedule"]
+    assert "cosine" in clip_schedule.choices
+    [clip_end] = [action for action in parser._actions if action.dest == "clip_end"]
+    assert clip_end.help.startswith("linear, exponential, zshape, cosine: final ε_end (default: 0; zshape 0.1; "
+                                    "cosine 0.05)")
+    assert resolve("--clip-schedule", "cosine")["clip_end"] == 0.05  # its class's default, into config.json
+    clip = make_clip_schedule("cosine", 0.2, clip_end=0.0)
+    assert [clip.value(int(f * T), T) for f in FRACTIONS] == pytest.approx((0.2, 0.170711, 0.1, 0.029289, 0), abs=5e-7)
+
+    run_dir = tmp_path / "cosine"
+    code, _, err = cli(*TINY, "--clip-schedule", "cosine", "--clip-init", "0.3", "--run-dir", run_dir)
+    assert code == 0, err
+    with open(run_dir / "updates.csv", newline="") as file:
+        logged = [float(row["clip_range"]) for row in csv.DictReader(file)]
+    assert logged == pytest.approx([CosineClip(0.3, 0.05).value(256 * k, 1024) for k in range(1, 5)])
+
+
+def test_each_decaying_strategy_has_its_own_default_clip_end():
+    for name, cls in SCHEDULES.items():
+        if issubclass(cls, schedules.DecayingClip):
+            assert make_clip_schedule(name, 0.4).clip_end == cls.default_clip_end
+            assert make_clip_schedule(name, 0.4, clip_end=0.02).clip_end == 0.02
+    assert schedules.ZShapeClip.default_clip_end == 0.1 and schedules.LinearClip.default_clip_end == 0.0

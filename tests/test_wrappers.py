@@ -6,7 +6,7 @@ import pytest
 import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-import envs as env_lib
+import envs
 from envs import RunningMeanStd, TimeFeature, VecNormalize
 from ppo_clip import Args
 
@@ -14,7 +14,7 @@ GAMMA = 0.99
 
 
 def pendulum(num_envs, normalize):
-    return env_lib.make_vec_env(Args(env_id="Pendulum-v1", normalize=normalize, gamma=GAMMA), num_envs)
+    return envs.make_vec_env(Args(env_id="Pendulum-v1", normalize=normalize, gamma=GAMMA), num_envs)
 
 
 def record(num_envs=4, steps=300, seed=0):
@@ -129,8 +129,8 @@ def test_time_feature_is_one_minus_k_over_K():
 
 
 def test_time_feature_on_pybullet_hopper():
-    env_lib.resolve_env_id("HopperBulletEnv-v0")
-    env = env_lib.make_env("HopperBulletEnv-v0", time_feature=True)()
+    envs.resolve_env_id("HopperBulletEnv-v0")
+    env = envs.make_env("HopperBulletEnv-v0", time_feature=True)()
     obs, _ = env.reset(seed=0)
     assert obs.shape == (16,) and obs[-1] == 1.0
     for k in range(1, 4):
