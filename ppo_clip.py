@@ -400,6 +400,9 @@ def clipped_surrogate(ratio: torch.Tensor, advantages: torch.Tensor, clip_range:
     return torch.min(ratio * advantages, torch.clamp(ratio, 1.0 - clip_range, 1.0 + clip_range) * advantages)
 
 
+LOGGED = ("policy_loss", "value_loss", "entropy", "action_std")  # what minibatch_loss returns to be logged
+
+
 def minibatch_loss(agent, obs, actions, old_logprobs, advantages, returns, clip_range, vf_coef: float,
                    ent_coef: float):
     """The loss of one minibatch,  −L(θ) + c_v·MSE(V, returns) − c_e·entropy  (Schulman et al. 2017, Eq. 9).
@@ -422,65 +425,62 @@ def minibatch_loss(agent, obs, actions, old_logprobs, advantages, returns, clip_
     return loss, ratio, log_ratio, {name: value.detach() for name, value in logged.items()}
 
 
-LOGGED = ("policy_loss", "value_loss", "entropy", "action_std")  # what minibatch_loss returns to be logged
-
-
 # ==== 6. Update ================================================================================================
+
+
+class UpdateStatistics:
+    """What ppo_update logs, kept in tensors allocated once and read out at its end (an .item() per minibatch costs more
+    than some of a step's arithmetic): each minibatch's r, at the `part` it trained on, and its LOGGED values."""
+
+    def __init__(self, epochs: int, batch_size: int, minibatch_size: int, device):
+        self.ratios = torch.empty(epochs, batch_size, device=device)  # r of every sample, as it was trained on
+        self.log_ratios = torch.empty_like(self.ratios)
+        self.logged = torch.empty(epochs * (batch_size // minibatch_size), len(LOGGED), device=device)
+        self.minibatch_size, self.minibatches = minibatch_size, 0
+
+    def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
+        self.ratios[epoch, part], self.log_ratios[epoch, part] = ratio.detach(), log_ratio.detach()
+        self.logged[self.minibatches] = torch.stack([logged[name] for name in LOGGED])
+        self.minibatches += 1
+
+    def summary(self, clip_range: float, continuous: bool) -> dict:
+        """TensorBoard tags and values: the losses' means over the minibatches (of M samples each); movavg's feed, mean
+        |r − 1| before clipping, over the last epoch and minibatch; policy/action_std: the action noise's mean std."""
+        mean, ratios = dict(zip(LOGGED, self.logged.mean(0).tolist(), strict=True)), self.ratios
+        return {
+            **{f"losses/{name}": mean[name] for name in ("policy_loss", "value_loss", "entropy")},
+            "losses/approx_kl": ((ratios - 1.0) - self.log_ratios).mean().item(),  # KL(old‖new), estimator k3
+            "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
+            "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
+            "losses/ratio_deviation_last_minibatch": (ratios[-1, -self.minibatch_size:] - 1.0).abs().mean().item(),
+            **({"policy/action_std": mean["action_std"]} if continuous else {}),
+        }
 
 
 def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, args: Args,
                loss_function=minibatch_loss) -> dict:
     """K epochs over shuffled minibatches of size M, one gradient step on `loss_function` each (minibatch_loss, or
-    its runs.compiled version).
-
-    Returns TensorBoard tags and values: the losses averaged over all minibatches; the policy change that movavg
-    feeds on, mean |r − 1| before clipping, over the last epoch and the last minibatch; for continuous actions
-    policy/action_std, the mean std of the exploration noise (gSDE's σ_eff).
-    """
+    its runs.compiled version). Returns the update's statistics (UpdateStatistics.summary)."""
     samples = (buffer.obs.flatten(0, 1), buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1),
                advantages.flatten(), returns.flatten())
-    batch_size, minibatch_size, epochs = len(samples[0]), args.minibatch_size, args.update_epochs
-    num_minibatches = batch_size // minibatch_size
-    # The statistics stay in tensors until the end: reading each one out with .item() at every minibatch costs
-    # more than some of the arithmetic of a step.
-    ratios = torch.empty(epochs, batch_size, device=samples[0].device)  # r of every sample, as it was trained on
-    log_ratios = torch.empty_like(ratios)
-    losses = torch.empty(epochs * num_minibatches, 4, device=samples[0].device)  # policy, value, entropy, std
+    batch_size, minibatch_size, device = len(samples[0]), args.minibatch_size, samples[0].device
+    statistics = UpdateStatistics(args.update_epochs, batch_size, minibatch_size, device)
     shuffled = [torch.empty_like(tensor) for tensor in samples]
-    for epoch in range(epochs):
-        # The batch is shuffled into one copy per epoch (the same memory each time); its minibatches are then
-        # slices of it, not gathers.
-        permutation = torch.randperm(batch_size, device=samples[0].device)
+    settings = {"clip_range": clip_range, "vf_coef": args.vf_coef, "ent_coef": args.ent_coef}
+    for epoch in range(args.update_epochs):
+        # Shuffled into the same memory every epoch: the minibatches are then slices of it, not gathers.
+        permutation = torch.randperm(batch_size, device=device)
         for tensor, shuffled_tensor in zip(samples, shuffled, strict=True):
             torch.index_select(tensor, 0, permutation, out=shuffled_tensor)
-        for minibatch in range(num_minibatches):
-            start = minibatch * minibatch_size
-            loss, ratio, log_ratio, logged = loss_function(
-                agent, *(tensor[start:start + minibatch_size] for tensor in shuffled), clip_range=clip_range,
-                vf_coef=args.vf_coef, ent_coef=args.ent_coef)
-
+        for minibatch in range(batch_size // minibatch_size):
+            part = slice(minibatch * minibatch_size, (minibatch + 1) * minibatch_size)
+            loss, ratio, log_ratio, logged = loss_function(agent, *(tensor[part] for tensor in shuffled), **settings)
             optimizer.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
             optimizer.step()
-
-            with torch.no_grad():
-                ratios[epoch, start:start + minibatch_size] = ratio
-                log_ratios[epoch, start:start + minibatch_size] = log_ratio
-                losses[epoch * num_minibatches + minibatch] = torch.stack([logged[name] for name in LOGGED])
-
-    # Every minibatch has M samples, so means over all samples are the means of the per-minibatch means.
-    policy_loss, value_loss, entropy, action_std = losses.mean(0).tolist()
-    stats = {
-        "losses/policy_loss": policy_loss, "losses/value_loss": value_loss, "losses/entropy": entropy,
-        "losses/approx_kl": ((ratios - 1.0) - log_ratios).mean().item(),  # KL(old‖new), estimator k3
-        "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
-        "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
-        "losses/ratio_deviation_last_minibatch": (ratios[-1, -minibatch_size:] - 1.0).abs().mean().item(),
-    }
-    if isinstance(agent.action_head, (DiagGaussianHead, GSDEHead)):
-        stats["policy/action_std"] = action_std
-    return stats
+            statistics.add(epoch, part, ratio, log_ratio, logged)
+    return statistics.summary(clip_range, continuous=isinstance(agent.action_head, (DiagGaussianHead, GSDEHead)))
 
 
 # ==== 7. Training loop =========================================================================================

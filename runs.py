@@ -44,10 +44,13 @@ NO_BOOTSTRAP_SUFFIX = "__no-truncation-bootstrap"  # run directories of --no-tru
 LEGACY_SETTINGS = {"clip_feed": "last-epoch", "truncation_bootstrap": True}
 RUN_FILES = ("checkpoint.pt", "config.json", "episodes.csv", "updates.csv", "summary.json", "eval.json", "videos")
 EPISODE_COLUMNS = ("global_step", "return", "length")
-# One row per update: its ε and learning rate, then the means of ppo_update's statistics (action_std: empty for
-# discrete actions).
-UPDATE_COLUMNS = ("global_step", "clip_range", "learning_rate", "policy_loss", "value_loss", "entropy", "approx_kl",
-                  "clipfrac", "ratio_deviation", "ratio_deviation_last_minibatch", "explained_variance", "action_std")
+# One row per update, after its global step: each column's TensorBoard scalar, its ε and learning rate, then the
+# means of ppo_update's statistics (empty where the update logs none: action_std for discrete actions).
+UPDATE_TAGS = {"clip_range": "charts/clip_range", "learning_rate": "charts/learning_rate",
+               **{name: "losses/" + name for name in ("policy_loss", "value_loss", "entropy", "approx_kl", "clipfrac",
+                                                      "ratio_deviation", "ratio_deviation_last_minibatch",
+                                                      "explained_variance")}, "action_std": "policy/action_std"}
+UPDATE_COLUMNS = ("global_step", *UPDATE_TAGS)
 
 RUNNING_GROUP = "run directory, evaluation, hardware"  # the fields of Args that say how to run, not what
 
@@ -505,14 +508,10 @@ class Run:
             self.writer.add_scalar("charts/episodic_length", length, step)
             self.recent_returns.append(ret)
         sps = int((global_step - self.start_step) / (time.time() - self.start_time))
-        self.writer.add_scalar("charts/clip_range", clip_range, global_step)
-        self.writer.add_scalar("charts/learning_rate", learning_rate, global_step)
-        self.writer.add_scalar("charts/SPS", sps, global_step)
-        for tag, value in stats.items():
+        scalars = {"charts/clip_range": clip_range, "charts/learning_rate": learning_rate, "charts/SPS": sps, **stats}
+        for tag, value in scalars.items():
             self.writer.add_scalar(tag, value, global_step)
-        self.updates_csv.writerow([global_step, clip_range, learning_rate,
-                                   *(stats.get(f"losses/{name}", "") for name in UPDATE_COLUMNS[3:-1]),
-                                   stats.get("policy/action_std", "")])
+        self.updates_csv.writerow([global_step, *(scalars.get(tag, "") for tag in UPDATE_TAGS.values())])
         self.episodes_file.flush()
         self.updates_file.flush()
         self.progress.update(global_step - self.progress.n)

@@ -169,14 +169,14 @@ def test_summary_records_how_the_run_was_made(tiny_run):
 def test_updates_csv_matches_tensorboard(tiny_run):
     with open(tiny_run / "updates.csv", newline="") as file:
         rows = list(csv.DictReader(file))
-    assert tuple(rows[0]) == runs.UPDATE_COLUMNS
+    assert tuple(rows[0]) == runs.UPDATE_COLUMNS == ("global_step", *runs.UPDATE_TAGS)
     assert [int(row["global_step"]) for row in rows] == [256, 512, 768, 1024]
     accumulator = events(tiny_run)
-    for column, tag in (("clip_range", "charts/clip_range"), ("learning_rate", "charts/learning_rate"),
-                        ("approx_kl", "losses/approx_kl"), ("ratio_deviation_last_minibatch",
-                                                            "losses/ratio_deviation_last_minibatch")):
-        assert [float(row[column]) for row in rows] == pytest.approx([e.value for e in accumulator.Scalars(tag)])
-    assert all(row["action_std"] == "" for row in rows)  # discrete actions
+    for column, tag in runs.UPDATE_TAGS.items():
+        if column == "action_std":
+            assert all(row[column] == "" for row in rows) and tag not in accumulator.Tags()["scalars"]  # discrete
+        else:
+            assert [float(row[column]) for row in rows] == pytest.approx([e.value for e in accumulator.Scalars(tag)])
 
 
 def test_a_finished_run_without_checkpoint_is_still_finished(tiny_run, tmp_path):
