@@ -105,6 +105,22 @@ def test_help_documents_every_setting_as_declared(monkeypatch):
     assert set(unlisted) == {"help"}  # no flag without a field
 
 
+def test_the_tasks_settings_are_of_their_fields_types():
+    # The annotations are the runtime types: a task's net_arch is a list, as config.json gives it back.
+    types = runs.field_types(ppo_clip.Args)
+    for env_id, settings in envs.STUDY_SETTINGS.items():
+        for key, value in settings.items():
+            kind = types[key]
+            if typing.get_origin(kind) is typing.Literal:
+                assert value in typing.get_args(kind), (env_id, key)
+            elif kind == list[int]:
+                assert type(value) is list and all(type(size) is int for size in value), (env_id, key)
+            else:
+                assert type(value) is kind, (env_id, key)
+        assert json.loads(json.dumps(runs.saved_settings(ppo_clip.Args(**settings)))) == {
+            **runs.saved_settings(ppo_clip.Args()), **settings}, env_id
+
+
 def test_help_lists_every_task_with_its_settings():
     epilog = runs.build_parser(ppo_clip.Args).epilog
     defaults = dataclasses.asdict(ppo_clip.Args())
