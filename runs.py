@@ -7,7 +7,7 @@ what it needs: the settings class (`Args`), the `train` function and the `make_a
 
     main(Args, train, make_agent)      python ppo_clip.py: parse, validate, prepare or resume the run, train, evaluate
     Run                                what train() calls: start (fresh or restored), log, checkpoint, finish
-    run_status(run_dir)                finished / interrupted / started / absent (run_all.sh and report.py read it)
+    run_status(run_dir)                finished / interrupted / started / absent (grid.py and report.py read it)
 """
 
 from __future__ import annotations
@@ -359,7 +359,7 @@ def run_files(run_dir: Path) -> list[str]:
 
 def run_status(run_dir: Path) -> str:
     """'finished', 'interrupted' (a checkpoint to --resume from), 'started' (files but no readable checkpoint:
-    stopped before its first checkpoint, or damaged) or 'absent'. Used by run_all.sh and report.py. A finished run
+    stopped before its first checkpoint, or damaged) or 'absent'. Used by grid.py and report.py. A finished run
     copied without its checkpoint (results/) is known by its summary.json."""
     if (run_dir / "summary.json").exists() and not (run_dir / "checkpoint.pt").exists():
         return "finished"
@@ -637,10 +637,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
     parser = build_parser(args_class)
     try:
         options = parser.parse_args(argv)
-        try:  # the flags of how to run within their ranges, whichever path below reads them
-            RunOptions(**running_options(args_class, options))
-        except ValueError as error:
-            raise UsageError(str(error)) from None
+        RunOptions(**running_options(args_class, options))  # the flags of how to run within their ranges
         if options.progress is None:
             options.progress = sys.stderr.isatty()
         if options.checkpoint is not None and not options.eval_only:
@@ -676,7 +673,10 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
                     return write_evaluation(checkpoint, run_dir, options, args_class, make_agent, device)
                 print(f"{run_dir}: the run is finished; nothing to resume")
                 return 0
-            args = args_class(**config, **running_options(args_class, options))
+            try:
+                args = args_class(**config, **running_options(args_class, options))
+            except ValueError as error:
+                raise UsageError(f"--resume {run_dir}: the checkpoint's saved settings are invalid: {error}") from None
         else:
             args = resolve_args(args_class, options)
             run_dir = options.run_dir or default_run_dir(args.env_id, args.clip_schedule, args.seed,
@@ -684,7 +684,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             prepare_run_dir(run_dir, options.overwrite)
             (run_dir / "config.json").write_text(json.dumps({**saved_settings(args), "versions": package_versions()},
                                                             indent=2))
-    except (UsageError, envs.MissingPackage) as error:
+    except (UsageError, ValueError, envs.MissingPackage) as error:  # ValueError: a flag of how to run out of range
         print(f"ppo_clip.py: error: {error}", file=sys.stderr)
         return 2
 

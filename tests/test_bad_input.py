@@ -134,6 +134,17 @@ def test_a_checkpoint_from_before_the_new_settings_resumes_as_it_ran(finished_ru
     assert code == 2 and "--clip-feed (saved: last-epoch)" in err
 
 
+def test_a_checkpoint_whose_saved_settings_are_out_of_range(finished_run, cli):
+    state = torch.load(finished_run / "checkpoint.pt", weights_only=True)
+    state["finished"], state["config"]["clip_init"] = False, -0.2  # a hand-edited or damaged config
+    torch.save(state, finished_run / "checkpoint.pt")
+    before = snapshot(finished_run)
+    code, _, err = cli("--resume", "--run-dir", finished_run)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "saved settings are invalid" in err and "--clip-init" in err and str(finished_run) in err
+    assert snapshot(finished_run) == before
+
+
 @pytest.mark.parametrize("content", [b"", b"not a checkpoint at all", None])
 def test_missing_or_corrupt_checkpoint(content, finished_run, tmp_path, cli):
     path = finished_run / "checkpoint.pt"
