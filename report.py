@@ -371,13 +371,14 @@ def reference_tables(variant: Variant) -> list[str]:
 
 
 def headline_table(variants: list[Variant], out: Path) -> str:
-    """Metric II beside the first reference: every task of the default variant, then each task as the study ran."""
+    """Metric II beside the first reference, on its tasks: those of the default variant, then as the study ran."""
+    reference = variants[0].references[0]
     rows = [[env_id + ("" if variant.suffix == "" else " (as the study ran)"),
-             *(beside(variant, "II", variant.references[0], env_id, s)[0] for s in variants[0].schedules)]
-            for variant in variants for env_id in variant.envs]
-    return write_markdown(out / "headline.md", ["task", *variants[0].schedules], rows,
-                          f"Metric II, ours · {variants[0].references[0].name.replace('_', ' ')} (mean ± std): time "
-                          f"limits bootstrapped, and as the study ran where it was run")
+             *(beside(variant, "II", reference, env_id, s)[0] for s in variants[0].schedules)]
+            for variant in variants for env_id in variant.envs if any(key[1] == env_id for key in reference.cells)]
+    return write_markdown(out / "headline.md", ["task", *variants[0].schedules], rows, f"Metric II, ours · "
+                          f"{reference.name.replace('_', ' ')} (mean ± std): time limits bootstrapped, and as the "
+                          "study ran where it was run")
 
 
 def best_count_table(variant: Variant) -> list[str]:
@@ -643,9 +644,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not args.runs_dir.is_dir():
             raise ReportError(f"RUNS_DIR {args.runs_dir} is not a directory")
-        for readme in args.readme:
-            if not readme.is_file():
-                raise ReportError(f"--readme {readme}: no such file")
+        if missing := [readme for readme in args.readme if not readme.is_file()]:
+            raise ReportError(f"--readme {missing[0]}: no such file")
         if args.smooth < 1:
             raise ReportError(f"--smooth must be >= 1, got {args.smooth}")
         references = [read_reference(path) for path in args.reference]

@@ -200,6 +200,16 @@ def test_headline_table(report_dir):
     assert "32 finished runs.\n\n" + "\n".join(lines) + "\n\n## Time limits bootstrapped" in text  # first
 
 
+def test_the_headline_leaves_out_the_tasks_the_reference_lacks(tmp_path):
+    for env_id in ("CartPole-v1", "Hopper-v5"):
+        make_run(tmp_path, env_id, "constant", 1, [100.0] * 5, summary=True)
+    (tmp_path / "ref.tsv").write_text(REFERENCE)
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out"), "--reference", str(tmp_path / "ref.tsv")]) == 0
+    headline = (tmp_path / "out" / "headline.md").read_text()
+    assert "| CartPole-v1 | 100.0 (n=1) · 100.5 ± 1.0 (≈) |" in headline and "Hopper-v5" not in headline
+    assert "| Hopper-v5 | 100.0 (n=1) · — |" in (tmp_path / "out" / "metric_II_vs_test.md").read_text()
+
+
 @pytest.mark.parametrize("values, reference, mark", [
     ([100.0], (100.0, 1.0, 5, "seeds"), "(≈)"),  # one seed: within 2 of the reference's stds, the weak check
     ([97.0], (100.0, 1.0, 5, "seeds"), "(↓)"),
