@@ -86,6 +86,12 @@ def measure_ours(config, vector_env: str, flags: tuple = ()) -> None:
 
 
 def measure_sb3(config, vector_env: str) -> None:
+    sb3_model(config, vector_env).learn(total_timesteps=config.total_timesteps)
+
+
+def sb3_model(config, vector_env: str = "sync"):
+    """Stable-Baselines3's PPO with the settings `config` (ppo_clip.Args): the same envs and wrappers (Monitor
+    first, so that its episode returns are the raw ones), normalisation, network, gSDE and hyperparameters."""
     import gymnasium as gym
     import torch.nn as nn
     from sb3_contrib.common.wrappers import TimeFeatureWrapper
@@ -117,13 +123,12 @@ def measure_sb3(config, vector_env: str) -> None:
     }
     if config.use_sde or not config.pixels:
         policy_kwargs["log_std_init"] = config.log_std_init
-    model = PPO("CnnPolicy" if config.pixels else "MlpPolicy", venv, learning_rate=learning_rate,
-                n_steps=config.num_steps, batch_size=config.minibatch_size, n_epochs=config.update_epochs,
-                gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_init,
-                ent_coef=config.ent_coef, vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm,
-                use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq, policy_kwargs=policy_kwargs,
-                seed=config.seed, device="cpu", verbose=0)
-    model.learn(total_timesteps=config.total_timesteps)
+    return PPO("CnnPolicy" if config.pixels else "MlpPolicy", venv, learning_rate=learning_rate,
+               n_steps=config.num_steps, batch_size=config.minibatch_size, n_epochs=config.update_epochs,
+               gamma=config.gamma, gae_lambda=config.gae_lambda, clip_range=config.clip_init,
+               ent_coef=config.ent_coef, vf_coef=config.vf_coef, max_grad_norm=config.max_grad_norm,
+               use_sde=config.use_sde, sde_sample_freq=config.sde_sample_freq, policy_kwargs=policy_kwargs,
+               seed=config.seed, device="cpu", verbose=0)
 
 
 def measure_ceiling(config, vector_env: str, gymnasium_classes: bool = False) -> None:

@@ -66,3 +66,17 @@ def test_bad_options_name_the_flag(script, args, words):
     assert process.returncode != 0
     last_line = process.stderr.strip().splitlines()[-1]
     assert "Traceback" not in process.stderr and all(word in last_line for word in words), process.stderr
+
+
+def test_sb3_learning_writes_its_episodes_as_ppo_clip_does(tmp_path):
+    pytest.importorskip("stable_baselines3")
+    result = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "sb3_learning.py"), "--task", "CartPole-v1",
+                             "--total-timesteps", "2048", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    with open(tmp_path / "episodes.csv") as file:
+        header, *rows = [line.split(",") for line in file.read().splitlines()]
+    assert header == ["global_step", "return", "length"] and rows
+    assert all(float(ret) == float(length) for _, ret, length in rows)  # CartPole's raw return: +1 a step
+    steps = [int(step) for step, _, _ in rows]
+    assert steps == sorted(steps) and steps[-1] <= 2048
+    assert result.stdout.startswith(f"SB3 PPO on CartPole-v1, seed 1: {len(rows)} episodes, Metric I ")
