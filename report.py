@@ -13,6 +13,8 @@ whose files end in __no-truncation-bootstrap), tables as NAME.md and NAME.csv, a
                               strategy, mean ± std over seeds
     metric_I_vs_REF, ...      with --reference: ours beside the reference's cell ("—" if it has none), and a mark
     best_counts               per strategy and metric: in how many tasks it had the best mean
+    threshold                 per task × strategy: how many runs the mean of 100 consecutive training episodes takes
+                              to the task's threshold (THRESHOLDS, else gymnasium's reward_threshold), and when
     welch_ci                  95% Welch t interval of Metric II(strategy) − Metric II(constant), per task
     improvement[_GROUP]       (and .png) P(strategy improves on constant), rliable, 95% stratified bootstrap CIs,
                               over the tasks where every strategy has the most seeds (≥ 3), and each group's share
@@ -58,12 +60,13 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 
+import gymnasium as gym  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 from scipy import stats  # noqa: E402
 
-from envs import TASK_GROUPS, study_tasks  # noqa: E402
+from envs import TASK_GROUPS, MissingPackage, gymnasium_id, register, study_tasks  # noqa: E402
 from runs import NO_BOOTSTRAP_SUFFIX, run_status  # noqa: E402
 from schedules import SCHEDULES, ClipSchedule, make_clip_schedule  # noqa: E402
 
@@ -76,6 +79,9 @@ VARIANTS = {True: ("", "time limits bootstrapped (the default)"),
             False: (NO_BOOTSTRAP_SUFFIX, "time limits as terminations, as the study's Stable-Baselines3 ran")}
 IMPROVEMENT_RESAMPLES = 5000
 NOT_RECORDED = "not recorded"  # runs made before summary.json listed their sessions
+# The return a task counts as learnt at, where gymnasium registers none (else its spec's reward_threshold). Pendulum:
+# a policy that swings the pole up and holds it ends its episodes above -200; one that has not, far below.
+THRESHOLDS = {"Pendulum-v1": -200.0}
 
 
 class ReportError(Exception):
@@ -393,6 +399,50 @@ def best_count_table(variant: Variant) -> list[str]:
                           "Tasks in which each strategy had the best mean")]
 
 
+def reward_threshold(env_id: str) -> float | None:
+    if env_id in THRESHOLDS:
+        return THRESHOLDS[env_id]
+    try:
+        register(env_id)
+        return gym.spec(gymnasium_id(env_id)).reward_threshold
+    except (gym.error.Error, MissingPackage):
+        return None
+
+
+def reached_at(run: Run, threshold: float) -> int | None:
+    """The global step of the first episode that brings the mean of the last 100 episodes to `threshold`."""
+    if len(run.returns) < LAST_EPISODES:
+        return None
+    means = np.convolve(run.returns, np.ones(LAST_EPISODES) / LAST_EPISODES, mode="valid")
+    reached = np.flatnonzero(means >= threshold)
+    return int(run.steps[reached[0] + LAST_EPISODES - 1]) if len(reached) else None
+
+
+def threshold_table(variant: Variant) -> list[str]:
+    """Per task with a threshold and strategy: 'k/n at lo–hi', k of its n runs reaching it, at these fractions of T."""
+    rows, csv_rows = [], []
+    for env_id in variant.envs:
+        if (threshold := reward_threshold(env_id)) is None:
+            continue
+        row = [env_id, f"{threshold:g}"]
+        for schedule in variant.schedules:
+            runs = sorted((run for run in variant.runs if (run.env_id, run.schedule) == (env_id, schedule)),
+                          key=lambda run: run.seed)
+            reached = [(run, reached_at(run, threshold)) for run in runs]
+            fractions = [step / run.total_timesteps for run, step in reached if step is not None]
+            csv_rows += [[env_id, str(float(threshold)), schedule, str(run.seed), "" if step is None else str(step),
+                          "" if step is None else f"{step / run.total_timesteps:.3f}"] for run, step in reached]
+            low, high = (f"{bound(fractions):.2f}" for bound in (min, max)) if fractions else ("", "")
+            span = f" at {low}" + (f"–{high}" if high != low else "") if fractions else ""
+            row.append(f"{len(fractions)}/{len(runs)}{span}" if runs else "—")
+        rows.append(row)
+    header = ["task", "threshold", "strategy", "seed", "reached_at_step", "fraction_of_T"]
+    return [variant.write("threshold", ["task", "threshold", *variant.schedules], rows,
+                          f"Runs whose mean of {LAST_EPISODES} consecutive training episodes reaches the task's "
+                          "threshold, and at what fraction of their steps (the range over those runs)",
+                          [header, *csv_rows])] if rows else []
+
+
 def welch_table(variant: Variant) -> list[str]:
     rows = []
     cells = variant.cells["II"]
@@ -450,8 +500,8 @@ def compute_table(variant: Variant) -> list[str]:
                           "the CPU it ran on and whether the loss was compiled (--compile), run by run")]
 
 
-TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, best_count_table, welch_table,
-                                                      improvement_tables, compute_table)
+TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,
+                                                      best_count_table, welch_table, improvement_tables, compute_table)
 
 
 # ---- Figures ---------------------------------------------------------------------------------------------------------

@@ -364,3 +364,32 @@ def test_probability_of_improvement_is_the_same_in_every_process():
     outputs = {subprocess.run([sys.executable, "-c", script.format(seed)], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout for seed in (1, 2)}
     assert len(outputs) == 1 and "linear" in outputs.pop()
+
+
+def test_threshold_table(tmp_path):
+    # 300 episodes over 30,000 steps, one every 100: the mean of 100 consecutive episodes first reaches CartPole's
+    # registered 475 at the window whose last episode is the 95th at 500 (95·500/100 = 475), episode 245.
+    make_run(tmp_path, "CartPole-v1", "constant", 1, [0.0] * 150 + [500.0] * 150, summary=True, total=30_000)
+    make_run(tmp_path, "CartPole-v1", "constant", 2, [474.0] * 300, summary=True, total=30_000)  # never
+    make_run(tmp_path, "CartPole-v1", "linear", 1, [500.0] * 99, summary=True, total=30_000)  # too few episodes
+    # Pendulum-v1 registers no threshold; the report's is -200: reached at the 100th episode, then at the 140th
+    # (any window that holds the -10,000 falls short).
+    make_run(tmp_path, "Pendulum-v1", "constant", 1, [-150.0] * 200, summary=True, total=20_000)
+    make_run(tmp_path, "Pendulum-v1", "constant", 2, [-150.0] * 39 + [-10_000.0] + [-150.0] * 160, summary=True,
+             total=20_000)
+    make_run(tmp_path, "Pendulum-v1", "linear", 1, [-150.0] * 200, summary=True, total=20_000)
+    make_run(tmp_path, "Pendulum-v1", "linear", 2, [-150.0] * 200, summary=True, total=20_000)
+    make_run(tmp_path, "NoThreshold-v0", "constant", 1, [1.0] * 200, summary=True)
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    header, *rows = read_csv(tmp_path / "out" / "threshold.csv")
+    assert header == ["task", "threshold", "strategy", "seed", "reached_at_step", "fraction_of_T"]
+    assert [row[:5] for row in rows] == [
+        ["CartPole-v1", "475.0", "constant", "1", "24500"], ["CartPole-v1", "475.0", "constant", "2", ""],
+        ["CartPole-v1", "475.0", "linear", "1", ""], ["Pendulum-v1", "-200.0", "constant", "1", "10000"],
+        ["Pendulum-v1", "-200.0", "constant", "2", "14000"], ["Pendulum-v1", "-200.0", "linear", "1", "10000"],
+        ["Pendulum-v1", "-200.0", "linear", "2", "10000"]]
+    assert rows[0][5] == "0.817" and rows[1][5] == ""
+    markdown = (tmp_path / "out" / "threshold.md").read_text()
+    assert "| CartPole-v1 | 475 | 1/2 at 0.82 | 0/1 |" in markdown
+    assert "| Pendulum-v1 | -200 | 2/2 at 0.50–0.70 | 2/2 at 0.50 |" in markdown
+    assert "NoThreshold-v0" not in markdown
