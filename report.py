@@ -291,7 +291,8 @@ def tally(values: list[str]) -> str:
 
 def how_made(run: Run) -> tuple[str, str]:
     """The CPUs a run trained on, and whether its loss was compiled (yes, no, mixed), from summary.json's sessions."""
-    sessions, flags = run.sessions or [{}], {session.get("compile") for session in run.sessions or [{}]}
+    sessions = run.sessions or [{}]
+    flags = {session.get("compile") for session in sessions}
     return (" + ".join(sorted({session.get("cpu", NOT_RECORDED) for session in sessions})),
             NOT_RECORDED if None in flags else "mixed" if len(flags) > 1 else "yes" if flags.pop() else "no")
 
