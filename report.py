@@ -429,13 +429,18 @@ def threshold_table(variant: Variant) -> list[str]:
         for schedule in variant.schedules:
             runs = sorted((run for run in variant.runs if (run.env_id, run.schedule) == (env_id, schedule)),
                           key=lambda run: run.seed)
-            reached = [(run, reached_at(run, threshold)) for run in runs]
-            fractions = [step / run.total_timesteps for run, step in reached if step is not None]
-            csv_rows += [[env_id, str(float(threshold)), schedule, str(run.seed), "" if step is None else str(step),
-                          "" if step is None else f"{step / run.total_timesteps:.3f}"] for run, step in reached]
-            low, high = (f"{bound(fractions):.2f}" for bound in (min, max)) if fractions else ("", "")
-            span = f" at {low}" + (f"–{high}" if high != low else "") if fractions else ""
-            row.append(f"{len(fractions)}/{len(runs)}{span}" if runs else "—")
+            fractions = []
+            for run in runs:
+                step = reached_at(run, threshold)
+                fraction = None if step is None else step / run.total_timesteps
+                fractions += [] if fraction is None else [fraction]
+                csv_rows.append([env_id, str(float(threshold)), schedule, str(run.seed),
+                                 *(("", "") if step is None else (str(step), f"{fraction:.3f}"))])
+            cell = f"{len(fractions)}/{len(runs)}" if runs else "—"
+            if fractions:
+                low, high = f"{min(fractions):.2f}", f"{max(fractions):.2f}"
+                cell += f" at {low}" + (f"–{high}" if high != low else "")
+            row.append(cell)
         rows.append(row)
     header = ["task", "threshold", "strategy", "seed", "reached_at_step", "fraction_of_T"]
     return [variant.write("threshold", ["task", "threshold", *variant.schedules], rows,
