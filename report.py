@@ -349,13 +349,16 @@ def metric_tables(variant: Variant) -> list[str]:
     return sections
 
 
-def beside(variant: Variant, label: str, reference: Reference, env_id: str, schedule: str) -> tuple[str, list]:
-    """One cell of ours beside a reference's, with its mark ("—" where either has none), and its CSV row."""
+def beside(variant: Variant, label: str, reference: Reference, env_id: str, schedule: str,
+           ref_std: bool = True) -> tuple[str, list]:
+    """One cell of ours beside a reference's (its mean ± std, or its mean alone), with its mark ("—" where either
+    has none), and its CSV row."""
     values, ref = variant.cells[label].get((env_id, schedule)), reference.cells.get((label, env_id, schedule))
     if values is None or ref is None:
         return "—" if values is None else f"{variant.ours(values)} · —", []
     mark, (mean, std) = agreement(values, ref), mean_std(values)
-    return (f"{variant.ours(values)} · {ref[0]:.1f} ± {ref[1]:.1f} {mark}".rstrip(),
+    ref_text = f"{ref[0]:.1f} ± {ref[1]:.1f}" if ref_std else f"{ref[0]:.1f}"
+    return (f"{variant.ours(values)} · {ref_text} {mark}".rstrip(),
             [env_id, schedule, f"{mean:.3f}", f"{std:.3f}", str(len(values)), f"{ref[0]:.3f}", f"{ref[1]:.3f}",
              str(ref[2]), ref[3], mark])
 
@@ -378,14 +381,15 @@ def reference_tables(variant: Variant) -> list[str]:
 
 
 def headline_table(variants: list[Variant], out: Path) -> str:
-    """Metric II beside the first reference, on its tasks: those of the default variant, then as the study ran."""
+    """Metric II beside the first reference's mean, on its tasks: those of the default variant, then as the study
+    ran. The reference's std, which the mark weighs, is left to the full tables, to keep the headline short."""
     reference = variants[0].references[0]
     rows = [[env_id + ("" if variant.suffix == "" else " (as the study ran)"),
-             *(beside(variant, "II", reference, env_id, s)[0] for s in variants[0].schedules)]
+             *(beside(variant, "II", reference, env_id, s, ref_std=False)[0] for s in variants[0].schedules)]
             for variant in variants for env_id in variant.envs if any(key[1] == env_id for key in reference.cells)]
-    return write_markdown(out / "headline.md", ["task", *variants[0].schedules], rows, f"Metric II, ours · "
-                          f"{reference.name.replace('_', ' ')} (mean ± std): time limits bootstrapped, and as the "
-                          "study ran where it was run")
+    return write_markdown(out / "headline.md", ["task", *variants[0].schedules], rows, f"Metric II, ours (mean ± "
+                          f"std) · {reference.name.replace('_', ' ')} (mean), marked as in the full tables: time "
+                          "limits bootstrapped, and as the study ran where it was run")
 
 
 def best_count_table(variant: Variant) -> list[str]:
