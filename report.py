@@ -435,11 +435,11 @@ def threshold_table(variant: Variant) -> list[str]:
                           key=lambda run: run.seed)
             fractions = []
             for run in runs:
-                step = reached_at(run, threshold)
-                fraction = None if step is None else step / run.total_timesteps
-                fractions += [] if fraction is None else [fraction]
-                csv_rows.append([env_id, str(float(threshold)), schedule, str(run.seed),
-                                 *(("", "") if step is None else (str(step), f"{fraction:.3f}"))])
+                step, reached = reached_at(run, threshold), ("", "")
+                if step is not None:
+                    fractions.append(step / run.total_timesteps)
+                    reached = (str(step), f"{fractions[-1]:.3f}")
+                csv_rows.append([env_id, str(float(threshold)), schedule, str(run.seed), *reached])
             cell = f"{len(fractions)}/{len(runs)}" if runs else "—"
             if fractions:
                 low, high = f"{min(fractions):.2f}", f"{max(fractions):.2f}"
