@@ -382,14 +382,22 @@ def reference_tables(variant: Variant) -> list[str]:
 
 def headline_table(variants: list[Variant], out: Path) -> str:
     """Metric II beside the first reference's mean, on its tasks: those of the default variant, then as the study
-    ran. The reference's std, which the mark weighs, is left to the full tables, to keep the headline short."""
-    reference = variants[0].references[0]
-    rows = [[env_id + ("" if variant.suffix == "" else " (as the study ran)"),
-             *(beside(variant, "II", reference, env_id, s, ref_std=False)[0] for s in variants[0].schedules)]
-            for variant in variants for env_id in variant.envs if any(key[1] == env_id for key in reference.cells)]
-    return write_markdown(out / "headline.md", ["task", *variants[0].schedules], rows, f"Metric II, ours (mean ± "
-                          f"std) · {reference.name.replace('_', ' ')} (mean), marked as in the full tables: time "
-                          "limits bootstrapped, and as the study ran where it was run")
+    ran. The reference's std, which the mark weighs, is left to the full tables, and a row whose cells share one seed
+    count below the most gives it once, beside the task, to keep the headline short."""
+    reference, schedules = variants[0].references[0], variants[0].schedules
+    rows = []
+    for variant in variants:
+        for env_id in (e for e in variant.envs if any(key[1] == e for key in reference.cells)):
+            cells = [beside(variant, "II", reference, env_id, s, ref_std=False)[0] for s in schedules]
+            labels = [] if variant.suffix == "" else ["as the study ran"]
+            counts = {len(variant.cells["II"][(env_id, s)]) for s in schedules if (env_id, s) in variant.cells["II"]}
+            tag = f" (n={min(counts)})"
+            if len(counts) == 1 and all(tag in cell for cell in cells if cell != "—"):
+                cells, labels = [cell.replace(tag, "", 1) for cell in cells], [*labels, tag[2:-1]]
+            rows.append([env_id + (f" ({', '.join(labels)})" if labels else ""), *cells])
+    return write_markdown(out / "headline.md", ["task", *schedules], rows, f"Metric II, ours (mean ± std) · "
+                          f"{reference.name.replace('_', ' ')} (mean), marked as in the full tables: time limits "
+                          "bootstrapped, and as the study ran where it was run")
 
 
 def best_count_table(variant: Variant) -> list[str]:

@@ -193,7 +193,7 @@ def test_headline_table(report_dir):
                         "bootstrapped, and as the study ran where it was run")
     assert lines[2] == "| task | constant | linear | zshape |"
     assert lines[4] == "| CartPole-v1 | 100.0 ± 1.6 · 100.5 ≈ | 120.0 ± 1.6 · 100.0 ↑ | 100.0 ± 1.6 · 103.0 ↓ |"
-    assert lines[6] == "| CartPole-v1 (as the study ran) | 11.5 ± 0.7 (n=2) · 100.5 | 31.5 ± 0.7 (n=2) · 100.0 | — |"
+    assert lines[6] == "| CartPole-v1 (as the study ran, n=2) | 11.5 ± 0.7 · 100.5 | 31.5 ± 0.7 · 100.0 | — |"
     text = (out / "report.md").read_text()
     assert "32 finished runs.\n\n" + "\n".join(lines) + "\n\n## Time limits bootstrapped" in text  # first
 
@@ -204,7 +204,7 @@ def test_the_headline_leaves_out_the_tasks_the_reference_lacks(tmp_path):
     (tmp_path / "ref.tsv").write_text(REFERENCE)
     assert report.main([str(tmp_path), "--out", str(tmp_path / "out"), "--reference", str(tmp_path / "ref.tsv")]) == 0
     headline = (tmp_path / "out" / "headline.md").read_text()
-    assert "| CartPole-v1 | 100.0 (n=1) · 100.5 (≈) |" in headline and "Hopper-v5" not in headline
+    assert "| CartPole-v1 (n=1) | 100.0 · 100.5 (≈) |" in headline and "Hopper-v5" not in headline
     assert "| Hopper-v5 | 100.0 (n=1) · — |" in (tmp_path / "out" / "metric_II_vs_test.md").read_text()
 
 
