@@ -317,11 +317,16 @@ class Variant:
         self.cells = {label: per_cell(self.runs, metric) for label, metric in METRICS.items()}
         self.most_seeds = max(len(values) for values in self.cells["I"].values())
 
-    def ours(self, values: np.ndarray) -> str:
-        """Mean ± std over seeds, with the seed count where it is below the most, or too few for a mark."""
+    def seed_note(self, count: int) -> str:
+        """'n=COUNT' where the count is below the most, or too few for a mark; else ''."""
+        return f"n={count}" if count < max(self.most_seeds, MIN_SEEDS) else ""
+
+    def ours(self, values: np.ndarray, seed_note: bool = True) -> str:
+        """Mean ± std over seeds, with its seed note (unless `seed_note` is False: the caller gives it)."""
         mean, std = mean_std(values)
         cell = f"{mean:.1f} ± {std:.1f}" if len(values) > 1 else f"{mean:.1f}"
-        return cell + (f" (n={len(values)})" if len(values) < max(self.most_seeds, MIN_SEEDS) else "")
+        note = self.seed_note(len(values)) if seed_note else ""
+        return f"{cell} ({note})" if note else cell
 
     def write(self, name: str, header: list[str], rows: list[list[str]], title: str, csv_rows=None) -> str:
         """NAME.csv (`csv_rows`, else `rows`) and NAME.md, with the variant's suffix; returns the Markdown."""
@@ -350,15 +355,15 @@ def metric_tables(variant: Variant) -> list[str]:
 
 
 def beside(variant: Variant, label: str, reference: Reference, env_id: str, schedule: str,
-           ref_std: bool = True) -> tuple[str, list]:
-    """One cell of ours beside a reference's (its mean ± std, or its mean alone), with its mark ("—" where either
-    has none), and its CSV row."""
+           ref_std: bool = True, seed_note: bool = True) -> tuple[str, list]:
+    """One cell of ours (with its seed note unless `seed_note` is False) beside a reference's (its mean ± std, or its
+    mean alone), with its mark ("—" where either has none), and its CSV row."""
     values, ref = variant.cells[label].get((env_id, schedule)), reference.cells.get((label, env_id, schedule))
     if values is None or ref is None:
-        return "—" if values is None else f"{variant.ours(values)} · —", []
+        return "—" if values is None else f"{variant.ours(values, seed_note)} · —", []
     mark, (mean, std) = agreement(values, ref), mean_std(values)
     ref_text = f"{ref[0]:.1f} ± {ref[1]:.1f}" if ref_std else f"{ref[0]:.1f}"
-    return (f"{variant.ours(values)} · {ref_text} {mark}".rstrip(),
+    return (f"{variant.ours(values, seed_note)} · {ref_text} {mark}".rstrip(),
             [env_id, schedule, f"{mean:.3f}", f"{std:.3f}", str(len(values)), f"{ref[0]:.3f}", f"{ref[1]:.3f}",
              str(ref[2]), ref[3], mark])
 
@@ -388,12 +393,11 @@ def headline_table(variants: list[Variant], out: Path) -> str:
     rows = []
     for variant in variants:
         for env_id in (e for e in variant.envs if any(key[1] == e for key in reference.cells)):
-            cells = [beside(variant, "II", reference, env_id, s, ref_std=False)[0] for s in schedules]
-            labels = [] if variant.suffix == "" else ["as the study ran"]
             counts = {len(variant.cells["II"][(env_id, s)]) for s in schedules if (env_id, s) in variant.cells["II"]}
-            tag = f" (n={min(counts)})"
-            if len(counts) == 1 and all(tag in cell for cell in cells if cell != "—"):
-                cells, labels = [cell.replace(tag, "", 1) for cell in cells], [*labels, tag[2:-1]]
+            shared = variant.seed_note(counts.pop()) if len(counts) == 1 else ""
+            cells = [beside(variant, "II", reference, env_id, s, ref_std=False, seed_note=not shared)[0]
+                     for s in schedules]
+            labels = ([] if variant.suffix == "" else ["as the study ran"]) + ([shared] if shared else [])
             rows.append([env_id + (f" ({', '.join(labels)})" if labels else ""), *cells])
     return write_markdown(out / "headline.md", ["task", *schedules], rows, f"Metric II, ours (mean ± std) · "
                           f"{reference.name.replace('_', ' ')} (mean), marked as in the full tables: time limits "
