@@ -685,17 +685,18 @@ def objective_figure(out: Path, clip_init: float = 0.2, fractions=(0.0, 0.5, 0.9
     return save_figure(figure, out / "clipped_objective.png")
 
 
-README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:\|.*\n)*")
+README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:\|.*\n)*\n*")
 
 
 def update_readme(readme: Path, out: Path) -> int:
     """Replace each table that follows a `<!-- results/report/NAME.md -->` marker in `readme` with out/NAME.md.
-    Returns how many were replaced; a marker whose file is not in `out` is an error."""
+    Each table is left followed by a blank line: in GitHub's Markdown, a line of text right after a table is one
+    more row of it. Returns how many were replaced; a marker whose file is not in `out` is an error."""
     def table(match):
         path = out / Path(match.group(1)).name
         if not path.exists():
             raise ReportError(f"--readme {readme}: {match.group(1)} is not among the tables written to {out}")
-        return f"<!-- {match.group(1)} -->\n{path.read_text().strip()}\n"
+        return f"<!-- {match.group(1)} -->\n{path.read_text().strip()}\n\n"
 
     text, count = README_TABLE.subn(table, readme.read_text())
     readme.write_text(text)

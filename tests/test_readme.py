@@ -85,7 +85,7 @@ def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_
     assert text.count("\n| task |") + text.count("\n| strategy |") == len(tables)  # no table without its file
     for name in tables:
         held = subprocess.run(["git", "show", f":{name}"], cwd=ROOT, capture_output=True, text=True).stdout
-        assert f"<!-- {name} -->\n{held.strip()}\n" in text, name
+        assert f"<!-- {name} -->\n{held.strip()}\n\n" in text, name  # a blank line ends the table
     # --readme rewrites exactly those tables from a report directory
     (tmp_path / "out").mkdir()
     for name in tables:
@@ -104,6 +104,18 @@ def test_the_readme_is_a_front_door():
     assert "results/README.md" in results
     for page in re.findall(r"\]\(((?:docs|results|benchmarks)/[\w./-]+?)(?:#[\w-]+)?\)", readme):
         assert (ROOT / page).exists(), page
+
+
+def test_readme_tables_end_with_a_blank_line(tmp_path):
+    """Text right after a table would render as one more row of it; --readme puts a blank line between."""
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- results/report/metric_II.md -->\n### old\n\n| task |\n|---|\n| 1 |\nFindings:\n")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "metric_II.md").write_text("### Metric II\n\n| task |\n|---|\n| 2 |\n")
+    assert report.update_readme(readme, tmp_path / "out") == 1
+    assert readme.read_text().endswith("### Metric II\n\n| task |\n|---|\n| 2 |\n\nFindings:\n")
+    assert report.update_readme(readme, tmp_path / "out") == 1  # and leaves it so
+    assert readme.read_text().count("| 2 |\n\nFindings:") == 1
 
 
 def test_readme_marker_without_its_table_is_an_error(tmp_path):
