@@ -41,6 +41,7 @@ from schedules import SCHEDULES, clip_end_help, make_clip_schedule
 
 # --clip-feed → the statistic of ppo_update that movavg's window receives after each update.
 CLIP_FEEDS = {"last-minibatch": "losses/ratio_deviation_last_minibatch", "last-epoch": "losses/ratio_deviation"}
+ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}  # --activation → the hidden layers' nonlinearity
 TASK, PPO, MODEL = "task and clipping strategy", "PPO hyperparameters", "networks and observations"
 
 
@@ -79,7 +80,7 @@ class Args(runs.RunOptions):
     max_grad_norm: float = setting(PPO, 0.5, "global gradient-norm clip", low=0, low_open=True)
 
     net_arch: list[int] = setting(MODEL, [64, 64], "hidden layers of the policy and value MLPs")
-    activation: Literal["tanh", "relu"] = setting(MODEL, "tanh", "hidden activation")
+    activation: Literal[tuple(ACTIVATIONS)] = setting(MODEL, "tanh", "hidden activation")
     ortho_init: bool = setting(MODEL, True, "orthogonal initialisation")
     log_std_init: float = setting(MODEL, 0.0, "initial log std of Gaussian actions (or of gSDE's noise weights)")
     use_sde: bool = setting(MODEL, False, "generalized state-dependent exploration (gSDE), not the diagonal Gaussian")
@@ -103,10 +104,9 @@ def layer_init(layer: nn.Module, gain: float, ortho_init: bool) -> nn.Module:
 
 def mlp(in_dim: int, hidden: list[int], activation: str, ortho_init: bool) -> nn.Sequential:
     """Hidden layers only (none: the identity); the heads that read the last layer's features are separate."""
-    act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
     layers, last = [], in_dim
     for size in hidden:
-        layers += [layer_init(nn.Linear(last, size), np.sqrt(2), ortho_init), act()]
+        layers += [layer_init(nn.Linear(last, size), np.sqrt(2), ortho_init), ACTIVATIONS[activation]()]
         last = size
     return nn.Sequential(*layers)
 
