@@ -495,7 +495,7 @@ def train(args: Args, run: runs.Run) -> dict:
     batch_size = args.num_envs * args.num_steps
     num_iterations = -(-args.total_timesteps // batch_size)  # at least T steps, as Stable-Baselines3
 
-    vec_env = envs.make_vec_env(args, args.num_envs, args.vector_env, run.env_state)
+    vec_env = envs.make_vec_env(args, args.num_envs, args.vector_env, run.sub_envs)
     agent = make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, device)
     optimizer = make_optimizer(agent, args)
     schedule = make_clip_schedule(args)

@@ -339,11 +339,20 @@ def load_checkpoint(path: Path, flag: str) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a damaged file: zip, pickle, EOF, runtime errors
-        reason = (str(error).strip().splitlines() or [type(error).__name__])[0][:120]
-        raise UsageError(f"{flag} {path}: not a readable checkpoint ({reason})") from None
+        raise UsageError(f"{flag} {path}: not a readable checkpoint ({envs.first_line(error)})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise UsageError(f"{flag} {path}: not a checkpoint written by ppo_clip.py (format {CHECKPOINT_FORMAT})")
     return state
+
+
+def saved_config(state: dict, source: str) -> dict:
+    """A checkpoint's settings, to make its run's envs from: a dict whose env id is one gymnasium has registered
+    (envs.saved_env_id), else UsageError naming `source`."""
+    config = state.get("config")
+    if not isinstance(config, dict):
+        raise UsageError(f"{source}: not a readable checkpoint (it has no settings)")
+    envs.saved_env_id(config.get("env_id"), source)
+    return config
 
 
 def default_run_dir(env_id: str, schedule: str, seed: int, truncation_bootstrap: bool | None = None) -> Path:
@@ -436,9 +445,15 @@ class Run:
 
     def __init__(self, args, run_dir: Path, checkpoint: dict | None = None):
         self.args, self.run_dir, self.checkpoint = args, run_dir, checkpoint
-        self.env_state = None  # the sub-envs pickled mid-episode, to continue them (envs.env_state)
-        if checkpoint is not None and checkpoint.get("env_state") is not None:
-            self.env_state = checkpoint["env_state"].numpy().tobytes()
+        self.sub_envs = None  # the checkpoint's envs, saved mid-episode, to continue them (envs.env_state)
+        saved = checkpoint.get("env_state") if checkpoint is not None else None
+        try:
+            if saved is not None and not (isinstance(saved, torch.Tensor) and saved.dtype == torch.uint8):
+                raise envs.EnvStateError("not a readable checkpoint (its env state is not bytes)")
+            if saved is not None:
+                self.sub_envs = envs.load_env_state(saved.numpy().tobytes(), args, args.num_envs)
+        except envs.EnvStateError as error:
+            raise UsageError(f"--resume: checkpoint {run_dir / 'checkpoint.pt'}: {error}") from None
 
     def start(self, vec_env, agent, optimizer, schedule, device, total_steps: int) -> Run:
         """A new run resets the envs; a resumed one restores the weights, the optimizer, movavg's window, the RNG,
@@ -460,7 +475,7 @@ class Run:
             self.global_step, self.iteration = checkpoint["global_step"], checkpoint["iteration"]
             if args.normalize:  # before any reset, so that the first observations see the saved statistics
                 vec_env.load_state_dict(checkpoint["normalization"])
-            if self.env_state is not None:  # the envs continue their episodes exactly where they were
+            if self.sub_envs is not None:  # the envs continue their episodes exactly where they were
                 self.next_obs = checkpoint["next_obs"].to(device)
             else:  # the envs could not be saved: new episodes, seeded from the run's seed and the step
                 obs, _ = vec_env.reset(seed=args.seed + self.global_step)  # (this also zeroes the discounted returns)
@@ -647,7 +662,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             if options.checkpoint is None:
                 raise UsageError("--eval-only needs --checkpoint PATH")
             state = load_checkpoint(options.checkpoint, "--checkpoint")
-            envs.register(state["config"]["env_id"])  # a missing simulator: one line, not a traceback
+            saved_config(state, f"--checkpoint {options.checkpoint}")
             video_dir = options.checkpoint.parent / "videos" if options.capture_video else None
             evaluate(state, args_class, make_agent, max(options.eval_episodes, 1), device, video_dir)
             return 0
@@ -661,8 +676,8 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
                                                          args_class.seed if options.seed is None else options.seed,
                                                          options.truncation_bootstrap)
             checkpoint = load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
-            config = checkpoint["config"] = {**LEGACY_SETTINGS, **checkpoint["config"]}
-            envs.register(config["env_id"])
+            saved = saved_config(checkpoint, f"--resume: checkpoint {run_dir / 'checkpoint.pt'}")
+            config = checkpoint["config"] = {**LEGACY_SETTINGS, **saved}
             changed = [key for key, value in given_settings(args_class, options).items() if value != config[key]]
             if changed:
                 flags = ", ".join(f"{envs.flag(key)} (saved: {config[key]})" for key in changed)
@@ -684,12 +699,13 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             prepare_run_dir(run_dir, options.overwrite)
             (run_dir / "config.json").write_text(json.dumps({**saved_settings(args), "versions": package_versions()},
                                                             indent=2))
+        run = Run(args, run_dir, checkpoint)  # a resumed run's envs, restored (and checked) before anything runs
     except (UsageError, ValueError, envs.MissingPackage) as error:  # ValueError: a flag of how to run out of range
         print(f"ppo_clip.py: error: {error}", file=sys.stderr)
         return 2
 
     try:
-        state = train(args, Run(args, run_dir, checkpoint))
+        state = train(args, run)
     except KeyboardInterrupt:
         print(f"\nStopped at once; the last checkpoint in {run_dir} is intact: continue with --resume", file=sys.stderr)
         return 130
