@@ -146,8 +146,8 @@ class Categorical:
     def __init__(self, logits: torch.Tensor):
         self.log_probs = torch.log_softmax(logits, dim=-1)
 
-    def sample(self) -> torch.Tensor:
-        return torch.multinomial(self.log_probs.exp(), 1, True).squeeze(-1)
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        return torch.multinomial(self.log_probs.exp(), 1, True, generator=generator).squeeze(-1)
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         return self.log_probs.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
@@ -175,9 +175,11 @@ class DiagGaussian:
         self.stddev = self.log_std.exp()
         self.noise = noise  # gSDE: a function giving each state's exploration noise z·W, instead of a fresh draw
 
-    def sample(self) -> torch.Tensor:
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
         with torch.no_grad():
-            return torch.normal(self.mean, self.stddev) if self.noise is None else self.mean + self.noise()
+            if self.noise is None:
+                return torch.normal(self.mean, self.stddev, generator=generator)
+            return self.mean + self.noise()
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         return (-((actions - self.mean) ** 2) / (2 * self.stddev**2) - self.log_std - LOG_SQRT_2PI).sum(-1)
@@ -227,9 +229,13 @@ class GSDEHead(nn.Module):
         self.register_buffer("exploration_matrices", torch.zeros(1, latent_dim, action_dim), persistent=False)
 
     def reset_noise(self, num_envs: int) -> None:
-        """Draw a fresh W ~ N(0, σ²) for each of `num_envs` envs."""
-        std = self.log_std.detach().exp()
-        self.exploration_matrices = torch.normal(torch.zeros(num_envs, *std.shape, device=std.device), std)
+        self.exploration_matrices = self.draw_exploration_matrices(self.log_std, num_envs)
+
+    @staticmethod
+    def draw_exploration_matrices(log_std, num_envs: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """A fresh W ~ N(0, σ²) for each of `num_envs` envs."""
+        std = log_std.detach().exp()
+        return torch.normal(torch.zeros(num_envs, *std.shape, device=std.device), std, generator=generator)
 
     def forward(self, latent):
         features = latent.detach()  # the noise does not train the features (SB3's learn_features=False)

@@ -293,6 +293,11 @@ def saved_settings(args) -> dict:
 # ==============================================================================================================
 
 
+def config_json(args) -> str:
+    """config.json: every setting of the run, and the versions of the packages it ran with."""
+    return json.dumps({**saved_settings(args), "versions": package_versions()}, indent=2)
+
+
 def package_versions() -> dict:
     versions = {"python": platform.python_version()}
     for package in ("torch", "gymnasium", "numpy", "box2d", "pybullet", "pybullet-envs-gymnasium", "mujoco",
@@ -443,8 +448,9 @@ class Run:
             return run.finish(...)
     """
 
-    def __init__(self, args, run_dir: Path, checkpoint: dict | None = None):
+    def __init__(self, args, run_dir: Path, checkpoint: dict | None = None, generator: torch.Generator | None = None):
         self.args, self.run_dir, self.checkpoint = args, run_dir, checkpoint
+        self.generator = generator or torch.default_generator  # the run's torch random stream (a population's own)
         self.sub_envs = None  # the checkpoint's envs, saved mid-episode, to continue them (envs.env_state)
         saved = checkpoint.get("env_state") if checkpoint is not None else None
         try:
@@ -469,7 +475,7 @@ class Run:
             agent.load_state_dict(checkpoint["agent"])
             optimizer.load_state_dict(checkpoint["optimizer"])
             schedule.load_state_dict(checkpoint["schedule"])
-            torch.set_rng_state(checkpoint["torch_rng"])
+            self.generator.set_state(checkpoint["torch_rng"])
             if checkpoint["cuda_rng"] is not None and device.type == "cuda":
                 torch.cuda.set_rng_state_all(checkpoint["cuda_rng"])
             self.global_step, self.iteration = checkpoint["global_step"], checkpoint["iteration"]
@@ -547,7 +553,7 @@ class Run:
             "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
             "schedule": self.schedule.state_dict(),
             "normalization": self.vec_env.state_dict() if self.args.normalize else None,
-            "torch_rng": torch.get_rng_state(), "next_obs": next_obs.cpu(),
+            "torch_rng": self.generator.get_state(), "next_obs": next_obs.cpu(),
             "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
             "env_state": pack_bytes(envs.env_state(self.vec_env)),
             "train_seconds": self.train_seconds + time.time() - self.start_time,
@@ -697,8 +703,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             run_dir = options.run_dir or default_run_dir(args.env_id, args.clip_schedule, args.seed,
                                                          args.truncation_bootstrap)
             prepare_run_dir(run_dir, options.overwrite)
-            (run_dir / "config.json").write_text(json.dumps({**saved_settings(args), "versions": package_versions()},
-                                                            indent=2))
+            (run_dir / "config.json").write_text(config_json(args))
         run = Run(args, run_dir, checkpoint)  # a resumed run's envs, restored (and checked) before anything runs
     except (UsageError, ValueError, envs.MissingPackage) as error:  # ValueError: a flag of how to run out of range
         print(f"ppo_clip.py: error: {error}", file=sys.stderr)

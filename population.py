@@ -1,0 +1,513 @@
+"""Many runs of one task in one process: seeds and strategies trained together, each as it would train alone.
+
+    python population.py --env-id Pendulum-v1 --clip-schedules constant,zshape --seeds 1,2,3 --out runs/population
+    python population.py --env-id CartPole-v1 --seeds 1-5 --out runs/pop --resume      # continue it after Ctrl-C
+
+On the MLP tasks a single run spends most of its time in per-operation overhead, not arithmetic: a Pendulum
+gradient step on the 64×64 networks costs about a millisecond, its matrix products a few microseconds of that. A
+population stacks its members' parameters (torch.func.stack_module_state) and runs the lecture's own functions on
+them with torch.func.vmap: ppo_clip.ActorCritic through functional_call for the rollout's inference, and
+ppo_clip.minibatch_loss for the update, so that one batched operation does the work of N.
+
+Each member is a run (runs.Run): its own directory with config.json, episodes.csv, updates.csv, summary.json,
+eval.json, TensorBoard logs and a checkpoint.pt that --eval-only reads as any run's. Each member's randomness is its
+own: its seed seeds its initialisation (as its single run's), its environments, and a torch.Generator of its own for
+its action sampling, gSDE noise and minibatch permutations, so that its results do not depend on which runs share
+the process, or on how many. Each member updates as its single run would: its own ε_t (and movavg window), its own
+advantage normalisation (minibatch_loss, vmapped), its own gradient-norm clip, and its own Adam state: one Adam over
+the stacked parameters is N Adams, as Adam works element by element and the members share the learning rate and
+the step count.
+
+What differs from a single run is rounding: batched products round differently from single ones, so a member's
+numbers agree with its single run's to float precision, not to the bit, and then drift apart as two runs on two CPU
+models do (docs/runs.md). A population trains vector observations (no --pixels) with the sync vector env.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.func import functional_call, stack_module_state, vmap
+
+import envs
+import ppo_clip
+import runs
+import schedules
+
+# The settings in which members may differ: the seed and the strategy, with each strategy's own parameters.
+MEMBER_SETTINGS = ("seed", "clip_schedule", "clip_init", "clip_end", "clip_alpha", "clip_window", "clip_lower",
+                   "clip_upper", "clip_feed")
+
+
+@dataclasses.dataclass
+class Member:
+    """One run of the population: its settings, directory, run machinery and the pieces its single run would own."""
+
+    args: ppo_clip.Args
+    run_dir: Path
+    run: runs.Run
+    agent: ppo_clip.ActorCritic  # holds the member's weights only for checkpoints and evaluation
+    optimizer: torch.optim.Adam  # likewise Adam's state
+    schedule: schedules.ClipSchedule
+    generator: torch.Generator
+    vec_env: object = None
+    global_step: int = 0
+    next_obs: torch.Tensor | None = None
+
+
+# Each member's parameters are one row of a flat (N, L) tensor, L a multiple of FLAT_ALIGN. CPU kernels run
+# vectors of 8-16 floats, unrolled, and the elements of a short remainder another way (fused Adam rounds them
+# differently): with rows of such a length, a member's elements sit at the same vector lanes whatever N is, and none
+# is ever in a remainder, so its arithmetic is the same in any population.
+FLAT_ALIGN = 256
+
+
+class PolicyStep(nn.Module):
+    """What the rollout needs of one member's ActorCritic at a step, as tensors (what vmap returns): π(·|s) as the
+    tensors of its distribution, gSDE's noise z·W (drawn inside the call, where the member's noise matrices are
+    the module's), and V(s)."""
+
+    def __init__(self, agent: ppo_clip.ActorCritic):
+        super().__init__()
+        self.agent = agent
+
+    def forward(self, obs):
+        dist, values = self.agent(obs)
+        tensors = {name: value for name, value in vars(dist).items() if isinstance(value, torch.Tensor)}
+        noise = dist.noise() if getattr(dist, "noise", None) is not None else torch.zeros(())
+        return tensors, noise, values
+
+
+class StackedAgent:
+    """N ActorCritics as one flat parameter tensor, called through the lecture's ActorCritic (vmapped
+    functional_call over views of it shaped as each parameter, stacked)."""
+
+    def __init__(self, agents: list[ppo_clip.ActorCritic]):
+        self.template = copy.deepcopy(agents[0]).to("meta")
+        params, self.buffers = stack_module_state(agents)
+        self.layout, offset = {}, 0  # name → (first column, shape)
+        for name, tensor in params.items():
+            self.layout[name] = (offset, tensor.shape[1:])
+            offset += tensor[0].numel()
+        self.flat = torch.zeros(len(agents), -(-offset // FLAT_ALIGN) * FLAT_ALIGN, device=params[name].device)
+        with torch.no_grad():
+            for name, tensor in params.items():
+                self.param_view(self.flat, name).copy_(tensor)
+        self.flat.requires_grad_()
+        self.gsde = isinstance(agents[0].action_head, ppo_clip.GSDEHead)
+        self.policy_step = PolicyStep(self.template)
+        self.forward = vmap(self.member_forward)
+
+    def param_view(self, flat: torch.Tensor, name: str) -> torch.Tensor:
+        """Parameter `name` of every member (or of one, for a 1-d row), a view into `flat` (parameters, gradients
+        or Adam's moments)."""
+        first, shape = self.layout[name]
+        return flat[..., first:first + shape.numel()].view(*flat.shape[:-1], *shape)
+
+    @property
+    def params(self) -> dict[str, torch.Tensor]:
+        return {name: self.param_view(self.flat, name) for name in self.layout}
+
+    def member_forward(self, params, buffers, obs):
+        """One member's π(·|s) as its tensors (vmap returns tensors), its gSDE noise z·W, and V(s)."""
+        return functional_call(self.policy_step, (params, buffers), (obs,))
+
+    def __call__(self, obs: torch.Tensor, distribution_class):
+        """The members' distributions (one object over stacked tensors) and values, obs of shape (N, envs, ...)."""
+        params = {f"agent.{name}": value for name, value in self.params.items()}
+        buffers = {f"agent.{name}": value for name, value in self.buffers.items()}
+        tensors, noise, values = self.forward(params, buffers, obs)
+        dist = distribution_class.__new__(distribution_class)
+        vars(dist).update(tensors)
+        if issubclass(distribution_class, ppo_clip.DiagGaussian):
+            dist.noise = (lambda: noise) if self.gsde else None
+        return dist, values
+
+    @staticmethod
+    def member_distribution(dist, i: int):
+        """Member i's distribution (the lecture's object, over its slice of the stacked tensors)."""
+        member = type(dist).__new__(type(dist))
+        vars(member).update({name: value[i] if isinstance(value, torch.Tensor) else value
+                             for name, value in vars(dist).items()})
+        return member
+
+    def member_loss(self, params, buffers, obs, actions, old_logprobs, advantages, returns, clip_range, vf_coef,
+                    ent_coef):
+        """ppo_clip.minibatch_loss of one member (vmapped over the population by Population.loss)."""
+        def agent(member_obs):
+            return functional_call(self.template, (params, buffers), (member_obs,))
+
+        return ppo_clip.minibatch_loss(agent, obs, actions, old_logprobs, advantages, returns, clip_range, vf_coef,
+                                       ent_coef)
+
+    def copy_to(self, agents: list[ppo_clip.ActorCritic]) -> None:
+        with torch.no_grad():
+            for i, agent in enumerate(agents):
+                for name, tensor in agent.named_parameters():
+                    tensor.copy_(self.param_view(self.flat[i], name))
+
+
+def clip_grad_norms_(flat: torch.Tensor, max_norm: float) -> torch.Tensor:
+    """nn.utils.clip_grad_norm_ of each member apart (a row of the flat parameters): its gradients scaled by
+    min(1, max_norm / (‖g‖ + 1e-6)), ‖g‖ the 2-norm of the member's gradients. Returns the members' norms."""
+    norms = flat.grad.norm(dim=1)
+    flat.grad.mul_((max_norm / (norms + 1e-6)).clamp(max=1.0).unsqueeze(1))
+    return norms
+
+
+def member_columns(tensor: torch.Tensor, members: int) -> torch.Tensor:
+    """(num_steps, N·num_envs, ...) → (N, num_steps·num_envs, ...): each member's samples in its single run's order."""
+    steps, columns = tensor.shape[:2]
+    return tensor.view(steps, members, columns // members, *tensor.shape[2:]).movedim(1, 0).flatten(1, 2)
+
+
+class Population:
+    """The members of one population while they train: one stacked agent, one Adam, one rollout buffer whose env
+    columns are the members' envs side by side (member i: columns i·num_envs to (i+1)·num_envs − 1)."""
+
+    def __init__(self, members: list[Member], device: torch.device):
+        self.members, self.device = members, device
+        self.args = args = members[0].args
+        self.stacked = StackedAgent([member.agent for member in members])
+        self.optimizer = torch.optim.Adam([self.stacked.flat], lr=args.learning_rate, eps=1e-5, fused=True)
+        self.load_optimizer_states()
+        space = members[0].vec_env
+        self.buffer = ppo_clip.RolloutBuffer(args.num_steps, len(members) * args.num_envs,
+                                             space.single_observation_space, space.single_action_space, device)
+        with torch.no_grad():
+            probe = members[0].agent(envs.obs_to_tensor(space.single_observation_space.sample()[None], device))[0]
+        self.distribution_class = type(probe)
+        self.loss = vmap(self.stacked.member_loss, in_dims=(0,) * 8 + (None, None))
+
+    # ---- Adam's state, stacked from and copied to each member's own Adam (the checkpoints hold those) ----
+
+    def load_optimizer_states(self) -> None:
+        """The stacked Adam's state from the members' Adams (a resumed run's, from its checkpoint)."""
+        states = [dict(zip(self.stacked.layout, member.optimizer.state_dict()["state"].values(), strict=True))
+                  for member in self.members if member.optimizer.state]
+        if not states:
+            return
+        flat = self.stacked.flat
+        stacked = {"step": next(iter(states[0].values()))["step"].clone()}
+        for key in ("exp_avg", "exp_avg_sq"):
+            stacked[key] = torch.zeros_like(flat)
+            for name in self.stacked.layout:
+                self.stacked.param_view(stacked[key], name).copy_(torch.stack([state[name][key] for state in states]))
+        self.optimizer.state[flat] = stacked
+
+    def store_optimizer_states(self) -> None:
+        """Each member's agent given its weights, and its Adam its row of the stacked Adam's state."""
+        self.stacked.copy_to([member.agent for member in self.members])
+        state = self.optimizer.state.get(self.stacked.flat)
+        if not state:
+            return
+        for i, member in enumerate(self.members):
+            for name, param in member.agent.named_parameters():
+                member.optimizer.state[param] = {
+                    "step": state["step"].clone(),
+                    **{key: self.stacked.param_view(state[key][i], name).clone() for key in ("exp_avg", "exp_avg_sq")}}
+
+    # ---- rollout ----
+
+    def reset_noise(self) -> None:
+        """gSDE: new exploration matrices, each member's from its own generator."""
+        log_std, envs_per_member = self.stacked.params["action_head.log_std"], self.args.num_envs
+        self.stacked.buffers["action_head.exploration_matrices"] = torch.stack([
+            ppo_clip.GSDEHead.draw_exploration_matrices(log_std[i], envs_per_member, member.generator)
+            for i, member in enumerate(self.members)])
+
+    def collect_rollout(self) -> list[list]:
+        """collect_rollout of every member at once (ppo_clip.collect_rollout, section 3, over N vector envs): fills
+        self.buffer and returns each member's finished episodes."""
+        args, buffer, members = self.args, self.buffer, self.members
+        episodes = [[] for _ in members]
+        buffer.final_values.zero_()
+        next_obs = torch.stack([member.next_obs for member in members])
+        for step in range(args.num_steps):
+            if self.stacked.gsde and (step == 0 or (args.sde_sample_freq > 0 and step % args.sde_sample_freq == 0)):
+                self.reset_noise()
+            with torch.inference_mode():
+                dist, values = self.stacked(next_obs, self.distribution_class)
+                if self.stacked.gsde:  # a = μ(s) + z·W, W drawn at reset_noise: nothing more to draw
+                    actions = dist.sample()
+                else:  # each member's draw from its own stream
+                    actions = torch.stack([self.stacked.member_distribution(dist, i).sample(member.generator)
+                                           for i, member in enumerate(members)])
+                buffer.obs[step] = next_obs.flatten(0, 1)
+                buffer.actions[step] = actions.flatten(0, 1)
+                buffer.logprobs[step] = dist.log_prob(actions).flatten()
+                buffer.values[step] = values.flatten()
+            final_obs, truncated_columns = next_obs.clone(), []
+            for i, member in enumerate(members):
+                member.global_step += args.num_envs
+                obs, rewards, terminations, truncations, infos = member.vec_env.step(
+                    envs.env_actions(actions[i], member.vec_env.single_action_space))
+                columns = slice(i * args.num_envs, (i + 1) * args.num_envs)
+                buffer.rewards[step, columns] = torch.as_tensor(rewards, dtype=torch.float32, device=self.device)
+                buffer.dones[step, columns] = torch.as_tensor(terminations | truncations, dtype=torch.float32,
+                                                              device=self.device)
+                truncated = np.flatnonzero(truncations & ~terminations)  # a termination wins when both are set
+                if args.truncation_bootstrap and len(truncated):
+                    final_obs[i, truncated] = envs.obs_to_tensor(np.stack(infos["final_obs"][truncated]), self.device)
+                    truncated_columns += list(i * args.num_envs + truncated)
+                episodes[i] += [(member.global_step, ret, length) for _, ret, length in envs.finished_episodes(infos)]
+                next_obs[i] = envs.obs_to_tensor(obs, self.device)
+            if truncated_columns:  # V(final obs) of the truncated episodes, for their bootstrap
+                with torch.inference_mode():
+                    final_values = self.stacked(final_obs, self.distribution_class)[1].flatten()
+                buffer.final_values[step, truncated_columns] = final_values[truncated_columns]
+        with torch.inference_mode():
+            buffer.last_values[:] = self.stacked(next_obs, self.distribution_class)[1].flatten()
+        for i, member in enumerate(members):
+            member.next_obs = next_obs[i]
+        return episodes
+
+    # ---- update ----
+
+    def update(self, advantages, returns, clip_ranges: torch.Tensor) -> list[dict]:
+        """ppo_clip.ppo_update of every member at once: K epochs over each member's own shuffled minibatches of size
+        M, one step of the vmapped minibatch_loss each, each member's gradients clipped to its own norm. Returns each
+        member's statistics (ppo_clip.UpdateStatistics.summary)."""
+        args, buffer, n = self.args, self.buffer, len(self.members)
+        samples = [member_columns(tensor, n) for tensor in (buffer.obs, buffer.actions, buffer.logprobs,
+                                                            advantages, returns)]
+        batch_size, minibatch_size = samples[0].shape[1], args.minibatch_size
+        statistics = [ppo_clip.UpdateStatistics(args.update_epochs, batch_size, minibatch_size, self.device)
+                      for _ in self.members]
+        rows = torch.arange(n, device=self.device).unsqueeze(1)
+        for epoch in range(args.update_epochs):
+            permutations = torch.stack([torch.randperm(batch_size, generator=member.generator).to(self.device)
+                                        for member in self.members])
+            shuffled = [tensor[rows, permutations] for tensor in samples]
+            for minibatch in range(batch_size // minibatch_size):
+                part = slice(minibatch * minibatch_size, (minibatch + 1) * minibatch_size)
+                loss, ratio, log_ratio, logged = self.loss(self.stacked.params, self.stacked.buffers,
+                                                           *(tensor[:, part] for tensor in shuffled), clip_ranges,
+                                                           args.vf_coef, args.ent_coef)
+                self.optimizer.zero_grad()
+                loss.sum().backward()  # member i's loss depends on its own parameters only: its own gradients
+                clip_grad_norms_(self.stacked.flat, args.max_grad_norm)
+                self.optimizer.step()
+                for i, member_statistics in enumerate(statistics):
+                    member_statistics.add(epoch, part, ratio[i], log_ratio[i],
+                                          {name: value[i] for name, value in logged.items()})
+        continuous = self.distribution_class is ppo_clip.DiagGaussian
+        return [member_statistics.summary(float(clip_ranges[i]), continuous)
+                for i, member_statistics in enumerate(statistics)]
+
+    # ---- the training loop ----
+
+    def train(self) -> list[dict]:
+        """ppo_clip.train for every member at once; returns each member's final checkpoint."""
+        args, members, n = self.args, self.members, len(self.members)
+        batch_size = args.num_envs * args.num_steps
+        num_iterations = -(-args.total_timesteps // batch_size)
+        iteration, stop = members[0].run.iteration, None
+        last_save = time.time()
+        while iteration < num_iterations:
+            iteration += 1
+            episodes = self.collect_rollout()
+            global_step = members[0].global_step
+            clip_ranges = [member.schedule.value(global_step, args.total_timesteps) for member in members]
+            learning_rate = args.learning_rate
+            if args.lr_schedule == "linear":
+                learning_rate *= max(1.0 - global_step / args.total_timesteps, 0.0)
+            for group in self.optimizer.param_groups:
+                group["lr"] = learning_rate
+            advantages, returns = ppo_clip.compute_gae(self.buffer.rewards, self.buffer.values,
+                                                       ppo_clip.bootstrap_values(self.buffer), self.buffer.dones,
+                                                       args.gamma, args.gae_lambda)
+            stats = self.update(advantages, returns, torch.tensor(clip_ranges, device=self.device))
+            values = member_columns(self.buffer.values, n)
+            targets = member_columns(returns, n)
+            for i, member in enumerate(members):
+                member.schedule.observe(stats[i][ppo_clip.CLIP_FEEDS[member.args.clip_feed]])
+                stats[i]["losses/explained_variance"] = runs.explained_variance(values[i], targets[i])
+                member.run.log(global_step, episodes[i], clip_ranges[i], learning_rate, stats[i])
+            stop = next((member for member in members if member.run.stop_requested), None)
+            if stop is not None:
+                break
+            if iteration < num_iterations and time.time() - last_save >= args.checkpoint_interval:
+                self.save(iteration, finished=False)
+                last_save = time.time()
+        return self.save(iteration, finished=iteration >= num_iterations, final=True)
+
+    def save(self, iteration: int, finished: bool, final: bool = False) -> list[dict]:
+        """Every member's checkpoint (its final one with summary.json when `final`), all at the same step."""
+        self.store_optimizer_states()
+        save = (lambda run, *a, **k: run.finish(*a, **k)) if final else (lambda run, *a, **k: run.save(*a, **k))
+        return [save(member.run, member.global_step, iteration, member.next_obs, finished=finished)
+                for member in self.members]
+
+
+# ==============================================================================================================
+# The command line: members from --clip-schedules × --seeds, the rest of the flags shared (ppo_clip.py's)
+# ==============================================================================================================
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'1,2,5' or '1-5' (or both, '1-3,7'): the seeds, in order, each once."""
+    seeds = []
+    for part in text.split(","):
+        low, _, high = part.partition("-")
+        if not (low.isdigit() and (not high or high.isdigit())):
+            raise runs.UsageError(f"--seeds: {part!r} is not a seed (an integer >= 0) or a range like 1-5")
+        seeds += range(int(low), int(high or low) + 1)
+    if len(set(seeds)) < len(seeds):
+        raise runs.UsageError(f"--seeds {text}: a seed is given twice (each member is a different run)")
+    return seeds
+
+
+def population_parser() -> argparse.ArgumentParser:
+    parser = runs.Parser(prog="population.py", description=__doc__.split("\n\n")[0], add_help=False,
+                         allow_abbrev=False)
+    parser.add_argument("--clip-schedules", default="constant",
+                        help=f"comma list of strategies (default: constant): {', '.join(schedules.SCHEDULES)}")
+    parser.add_argument("--seeds", default="1", help="seeds: a comma list or ranges, as 1,2,3 or 1-5 (default: 1)")
+    parser.add_argument("--out", type=Path, default=Path("runs"), help="the members' run directories go here, "
+                        "as OUT/ENV__SCHEDULE__SEED (default: runs)")
+    return parser
+
+
+def member_settings(argv: list[str]) -> tuple[argparse.Namespace, list[ppo_clip.Args], list[Path]]:
+    """Each member's settings, as ppo_clip.py would resolve them for its strategy and seed, and its run directory;
+    UsageError for a population that cannot be made."""
+    population, rest = population_parser().parse_known_args(argv)
+    options = runs.build_parser(ppo_clip.Args).parse_args(rest)
+    for flag in ("clip_schedule", "seed", "run_dir", "checkpoint", "eval_only", "overwrite"):
+        if getattr(options, flag) not in (None, False):
+            raise runs.UsageError(f"{envs.flag(flag)} is not for a population: its members come from --clip-schedules "
+                                  "and --seeds, their directories from --out")
+    strategies = population.clip_schedules.split(",")
+    if unknown := [name for name in strategies if name not in schedules.SCHEDULES]:
+        raise runs.UsageError(f"--clip-schedules: unknown strategy {unknown[0]!r}; choose from "
+                              f"{', '.join(schedules.SCHEDULES)}")
+    if len(set(strategies)) < len(strategies):
+        raise runs.UsageError(f"--clip-schedules {population.clip_schedules}: a strategy is given twice")
+    settings, run_dirs = [], []
+    for strategy in strategies:
+        for seed in parse_seeds(population.seeds):
+            args = runs.resolve_args(ppo_clip.Args, argparse.Namespace(**{**vars(options), "clip_schedule": strategy,
+                                                                           "seed": seed}))
+            schedules.make_clip_schedule(args)  # the strategy's own checks, before anything is written
+            settings.append(args)
+            run_dirs.append(population.out / runs.default_run_dir(args.env_id, strategy, seed,
+                                                                  args.truncation_bootstrap).name)
+    check_members(settings)
+    return options, settings, run_dirs
+
+
+def check_members(settings: list[ppo_clip.Args]) -> None:
+    """Members train together only if they differ in nothing but MEMBER_SETTINGS, on a task a population runs."""
+    first = runs.saved_settings(settings[0])
+    for args in settings[1:]:
+        if differ := [key for key, value in runs.saved_settings(args).items()
+                      if key not in MEMBER_SETTINGS and value != first[key]]:
+            raise runs.UsageError("the members' settings must differ only in seed and strategy; these differ: "
+                                  + ", ".join(envs.flag(key) for key in differ))
+    args = settings[0]
+    if args.pixels:
+        raise runs.UsageError(f"--env-id {args.env_id}: a population trains vector observations; pixel tasks "
+                              "(--pixels, CarRacing) run as single runs")
+    if args.vector_env != "sync":
+        raise runs.UsageError("--vector-env: a population steps its members' envs in this process (sync)")
+    if args.compile:
+        raise runs.UsageError("--compile is for single runs: a population's update is vmapped, not compiled")
+
+
+def make_member(args: ppo_clip.Args, run_dir: Path, resume: bool, device: torch.device) -> Member:
+    """A member as its single run would start: its run directory (new, or its checkpoint read to resume), its
+    envs, its initial weights seeded by its seed (as ppo_clip.train does), and its own random stream after that."""
+    checkpoint = None
+    if resume:
+        checkpoint = runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
+        saved = runs.saved_config(checkpoint, f"--resume: checkpoint {run_dir / 'checkpoint.pt'}")
+        if saved != runs.saved_settings(args):
+            raise runs.UsageError(f"--resume: {run_dir} holds a run with other settings than this member's")
+    torch.manual_seed(args.seed)
+    generator = torch.Generator().manual_seed(args.seed)
+    run = runs.Run(args, run_dir, checkpoint, generator)
+    vec_env = envs.make_vec_env(args, args.num_envs, "sync", run.sub_envs)
+    agent = ppo_clip.make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, device)
+    generator.set_state(torch.get_rng_state())  # the member's stream goes on from where its single run's would
+    return Member(args, run_dir, run, agent, ppo_clip.make_optimizer(agent, args),
+                  schedules.make_clip_schedule(args), generator, vec_env)
+
+
+def prepare(settings, run_dirs, resume: bool) -> None:
+    """New runs: their directories made (and refused if they hold a run); a resumed population: every member
+    interrupted at the same step."""
+    if resume:
+        status = {run_dir: runs.run_status(run_dir) for run_dir in run_dirs}
+        if not_interrupted := [f"{run_dir} ({found})" for run_dir, found in status.items() if found != "interrupted"]:
+            raise runs.UsageError(f"--resume continues an interrupted population; not interrupted: "
+                                  f"{', '.join(not_interrupted)}")
+        steps = {runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume")["global_step"] for run_dir in run_dirs}
+        if len(steps) > 1:
+            raise runs.UsageError(f"--resume: the members' checkpoints are at different steps ({sorted(steps)}): "
+                                  "they were not one population; resume each as a single run")
+        return
+    if held := [run_dir for run_dir in run_dirs if runs.run_files(run_dir)]:
+        raise runs.UsageError(f"{held[0]} already holds a run: a population packs only runs that have not started "
+                              "(continue an interrupted population with --resume, a single run with ppo_clip.py "
+                              "--resume)")
+    for args, run_dir in zip(settings, run_dirs, strict=True):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(runs.config_json(args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python population.py: the members' settings checked, their directories made (or resumed), trained together,
+    then each evaluated. Exit codes as ppo_clip.py's: 0 done, 2 a bad input (nothing written), 130 interrupted."""
+    argv = sys.argv[1:] if argv is None else argv
+    if {"-h", "--help"} & set(argv):
+        population_parser().print_help()
+        print("\nEvery other flag is ppo_clip.py's (python ppo_clip.py --help), shared by all members.")
+        return 0
+    try:
+        options, settings, run_dirs = member_settings(argv)
+        device = runs.resolve_device(options.device)
+        if len(set(run_dirs)) < len(run_dirs):
+            raise runs.UsageError("two members would share a run directory")
+        prepare(settings, run_dirs, options.resume)
+        torch.set_num_threads(settings[0].torch_threads)
+        members = [make_member(args, run_dir, options.resume, device) for args, run_dir in zip(settings, run_dirs,
+                                                                                             strict=True)]
+    except (runs.UsageError, ValueError, envs.MissingPackage) as error:
+        print(f"population.py: error: {error}", file=sys.stderr)
+        return 2
+    args = settings[0]
+    batch_size = args.num_envs * args.num_steps
+    with contextlib.ExitStack() as stack:
+        for member in members:
+            run = stack.enter_context(member.run.start(member.vec_env, member.agent, member.optimizer,
+                                                       member.schedule, device,
+                                                       -(-args.total_timesteps // batch_size) * batch_size))
+            member.global_step, _, member.next_obs = run
+        for member in members:
+            member.run.sessions[-1]["population"] = len(members)
+        population = Population(members, device)
+        try:
+            states = population.train()
+        except KeyboardInterrupt:
+            print("\nStopped at once; the last checkpoints are intact: continue with --resume", file=sys.stderr)
+            return 130
+    if not states[0]["finished"]:
+        return 130
+    if options.eval_episodes > 0:
+        for state, member in zip(states, members, strict=True):
+            runs.write_evaluation(state, member.run_dir, options, ppo_clip.Args, ppo_clip.make_agent, device)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
