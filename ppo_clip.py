@@ -35,7 +35,7 @@ import torch.nn.functional as F
 import envs
 import runs
 from runs import sde_sample_freq, setting
-from schedules import SCHEDULES, clip_end_help, make_clip_schedule
+from schedules import FLOOR, SCHEDULES, clip_end_help, make_clip_schedule
 
 # ==== 1. Args ==================================================================================================
 
@@ -57,7 +57,7 @@ class Args(runs.RunOptions):
     clip_end: float | None = setting(TASK, None, clip_end_help, low=0)  # its help names each strategy's default
     clip_alpha: float = setting(TASK, 0.99, "exponential: α per 1% of training", low=0, high=1, low_open=True)
     clip_window: int = setting(TASK, 5, "movavg: window length n", low=1)
-    clip_lower: float = setting(TASK, 0.1, "movavg: lower bound ε_lb", low=0)
+    clip_lower: float | None = setting(TASK, None, f"movavg: lower bound ε_lb (default: {FLOOR})", low=0)
     clip_upper: float | None = setting(TASK, None, "movavg: upper bound ε_ub (default: ε0)", low=0)
     clip_feed: Literal[tuple(CLIP_FEEDS)] = setting(TASK, "last-minibatch", "movavg: mean |r - 1| fed to the window "
                                                     "after an update: over its last minibatch (authors' code) or epoch")

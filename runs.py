@@ -241,6 +241,7 @@ def resolve_args(args_class, options: argparse.Namespace):
     except ValueError as error:
         raise UsageError(str(error)) from None
     args.clip_end = getattr(schedule, "clip_end", args.clip_end)  # what the strategy resolved, for config.json
+    args.clip_lower = getattr(schedule, "lower", args.clip_lower)
     args.clip_upper = getattr(schedule, "upper", args.clip_upper)
     if args.pixels and args.normalize:
         raise UsageError("--pixels with --normalize: the frames stay uint8 for the CNN, which scales them by 1/255; "
@@ -690,6 +691,9 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
                 return 0
             try:
                 args = args_class(**config, **running_options(args_class, options))
+                # A run whose saved settings hold ε constant (zshape's or movavg's 0.1 at ε0 = 0.1, their default
+                # before it became FLOOR) is refused here, in one line, not by train()'s traceback.
+                schedules.make_clip_schedule(args)
             except ValueError as error:
                 raise UsageError(f"--resume {run_dir}: the checkpoint's saved settings are invalid: {error}") from None
         else:

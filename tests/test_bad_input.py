@@ -32,6 +32,15 @@ def snapshot(run_dir):
     return {path.name: path.read_bytes() for path in sorted(run_dir.iterdir())}
 
 
+# Settings that hold a strategy's ε constant (CartPole's ε0 is 0.2), and the flags that the error names.
+CONSTANT = [
+    (["--clip-schedule", "zshape", "--clip-end", "0.2"], ["--clip-end 0.2 = --clip-init 0.2"]),
+    (["--clip-schedule", "movavg", "--clip-lower", "0.2"], ["--clip-lower 0.2 >= --clip-upper 0.2"]),
+    (["--clip-schedule", "linear", "--clip-end", "0.2"], ["--clip-end 0.2 >= --clip-init 0.2"]),
+    (["--clip-schedule", "exponential", "--clip-alpha", "1"], ["--clip-alpha 1", "below 1"]),
+    (["--clip-schedule", "exponential", "--clip-end", "0.3"], ["--clip-end 0.3 >= --clip-init 0.2"]),
+]
+
 BAD = [
     (["--env-id", "NoSuchEnv-v9"], ["--env-id", "CartPole-v1", "HopperBulletEnv-v0"]),
     (["--clip-schedule", "cosine"], ["--clip-schedule", "constant", "linear", "exponential", "zshape", "movavg"]),
@@ -43,6 +52,7 @@ BAD = [
     (["--clip-schedule", "movavg", "--clip-window", "2.5"], ["--clip-window", "integer"]),
     (["--clip-schedule", "movavg", "--clip-lower", "0.3", "--clip-upper", "0.2"], ["--clip-lower", "--clip-upper"]),
     (["--clip-schedule", "movavg", "--clip-lower", "0.3"], ["--clip-lower", "--clip-upper", "--clip-init"]),
+    *((args, [*flags, "would be constant", "--clip-schedule constant"]) for args, flags in CONSTANT),
     (["--minibatch-size", "512"], ["--minibatch-size", "--num-envs", "--num-steps", "at most 256"]),
     (["--minibatch-size", "100"], ["--minibatch-size", "does not divide", "128"]),
     (["--num-envs", "0"], ["--num-envs", ">= 1"]),
@@ -67,6 +77,13 @@ def test_bad_input_is_one_line_naming_the_flag(args, words, finished_once, cli):
     for word in words:
         assert word in err
     assert snapshot(finished_once) == before  # not even --overwrite removed anything
+
+
+@pytest.mark.parametrize("args", [args for args, _ in CONSTANT], ids=[" ".join(args) for args, _ in CONSTANT])
+def test_a_strategy_held_constant_writes_nothing(args, tmp_path, cli):
+    code, _, err = cli(*TINY, "--run-dir", tmp_path / "run", *args)
+    assert code == 2 and err.startswith(f"ppo_clip.py: error: --clip-schedule {args[1]} with ")
+    assert not (tmp_path / "run").exists()
 
 
 def outside(field) -> list:
@@ -142,6 +159,19 @@ def test_a_checkpoint_whose_saved_settings_are_out_of_range(finished_run, cli):
     code, _, err = cli("--resume", "--run-dir", finished_run)
     assert code == 2 and len(err.strip().splitlines()) == 1
     assert "saved settings are invalid" in err and "--clip-init" in err and str(finished_run) in err
+    assert snapshot(finished_run) == before
+
+
+def test_a_checkpoint_whose_strategy_is_held_constant(finished_run, cli):
+    # As the MuJoCo tasks at ε0 = 0.1 were, with zshape's ε_end of 0.1 before it became min(0.1, ε0/2).
+    state = torch.load(finished_run / "checkpoint.pt", weights_only=True)
+    state["finished"] = False
+    state["config"].update(clip_schedule="zshape", clip_init=0.1, clip_end=0.1)
+    torch.save(state, finished_run / "checkpoint.pt")
+    before = snapshot(finished_run)
+    code, _, err = cli("--resume", "--run-dir", finished_run)
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "saved settings are invalid: --clip-schedule zshape with --clip-end 0.1 = --clip-init 0.1" in err
     assert snapshot(finished_run) == before
 
 

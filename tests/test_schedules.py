@@ -6,6 +6,7 @@ import math
 
 import pytest
 
+import envs
 import runs
 import schedules
 from conftest import TINY, resolve
@@ -45,7 +46,6 @@ def test_floors_and_parameters():
     assert make_clip_schedule("linear", 0.2, clip_end=0.05).value(T // 2, T) == pytest.approx(0.1)
     assert make_clip_schedule("exponential", 0.2, clip_end=0.1).value(T, T) == pytest.approx(0.1)
     assert make_clip_schedule("exponential", 0.2, alpha=0.9).value(T // 100, T) == pytest.approx(0.18)
-    assert make_clip_schedule("exponential", 0.2, alpha=1.0).value(T, T) == pytest.approx(0.2)
     zshape = make_clip_schedule("zshape", 0.4, clip_end=0.2)
     assert zshape.value(T // 2, T) == pytest.approx(0.3)
 
@@ -143,8 +143,8 @@ def test_a_registered_strategy_is_offered_built_and_trained(monkeypatch, tmp_pat
     [clip_schedule] = [action for action in parser._actions if action.dest == "clip_schedule"]
     assert "cosine" in clip_schedule.choices
     [clip_end] = [action for action in parser._actions if action.dest == "clip_end"]
-    assert clip_end.help.startswith("linear, exponential, zshape, cosine: final ε_end (default: 0; zshape 0.1; "
-                                    "cosine 0.05)")
+    assert clip_end.help.startswith("linear, exponential, zshape, cosine: final ε_end (default: 0; zshape "
+                                    "min(0.1, ε0/2); cosine 0.05)")
     assert resolve("--clip-schedule", "cosine")["clip_end"] == 0.05  # its class's default, into config.json
     clip = make_clip_schedule("cosine", 0.2, clip_end=0.0)
     assert [clip.value(int(f * T), T) for f in FRACTIONS] == pytest.approx((0.2, 0.170711, 0.1, 0.029289, 0), abs=5e-7)
@@ -160,6 +160,84 @@ def test_a_registered_strategy_is_offered_built_and_trained(monkeypatch, tmp_pat
 def test_each_decaying_strategy_has_its_own_default_clip_end():
     for name, cls in SCHEDULES.items():
         if issubclass(cls, schedules.DecayingClip):
-            assert make_clip_schedule(name, 0.4).clip_end == cls.default_clip_end
             assert make_clip_schedule(name, 0.4, clip_end=0.02).clip_end == 0.02
-    assert schedules.ZShapeClip.default_clip_end == 0.1 and schedules.LinearClip.default_clip_end == 0.0
+    assert make_clip_schedule("linear", 0.1).clip_end == make_clip_schedule("exponential", 0.1).clip_end == 0.0
+    assert schedules.ZShapeClip.default_clip_end is schedules.FLOOR
+
+
+@pytest.mark.parametrize("clip_init, floor", [(0.4, 0.1), (0.2, 0.1), (0.1, 0.05), (0.05, 0.025)])
+def test_zshape_and_movavg_default_to_a_floor_below_their_initial_value(clip_init, floor):
+    # min(0.1, ε0/2): the study's 0.1 from ε0 = 0.2 up; a fixed 0.1 would hold both constant at ε0 = 0.1.
+    assert make_clip_schedule("zshape", clip_init).clip_end == floor
+    assert make_clip_schedule("movavg", clip_init).lower == floor
+    assert make_clip_schedule("zshape", clip_init, clip_end=0.1 * clip_init).clip_end == 0.1 * clip_init
+    assert make_clip_schedule("movavg", clip_init, lower=0.0).lower == 0.0
+
+
+CONSTANT = [  # settings that hold a strategy's ε at one value, the flags its error names, and that value
+    ({"schedule": "zshape", "clip_end": 0.2}, ["--clip-end 0.2 = --clip-init 0.2", "must differ"], 0.2),
+    ({"schedule": "movavg", "lower": 0.2}, ["--clip-lower 0.2 >= --clip-upper 0.2", "must be below"], 0.2),
+    ({"schedule": "movavg", "lower": 0.15, "upper": 0.1}, ["--clip-lower 0.15 >= --clip-upper 0.1"], 0.1),
+    ({"schedule": "linear", "clip_end": 0.2}, ["--clip-end 0.2 >= --clip-init 0.2", "must be below"], 0.2),
+    ({"schedule": "linear", "clip_end": 0.3}, ["--clip-end 0.3 >= --clip-init 0.2"], 0.3),
+    ({"schedule": "exponential", "alpha": 1.0}, ["--clip-alpha 1", "must be below 1"], 0.2),
+    ({"schedule": "exponential", "clip_end": 0.25}, ["--clip-end 0.25 >= --clip-init 0.2"], 0.25),
+]
+
+
+@pytest.mark.parametrize("settings, words, clip_range", CONSTANT, ids=[str(settings) for settings, _, _ in CONSTANT])
+def test_settings_that_hold_the_clip_range_constant_are_refused(settings, words, clip_range):
+    # Such a run is PPO with a constant ε, under another strategy's name: the message says so, and which flags.
+    settings = {"clip_init": 0.2, **settings}
+    with pytest.raises(ValueError) as error:
+        make_clip_schedule(**settings)
+    message = str(error.value)
+    assert message.startswith(f"--clip-schedule {settings['schedule']} with ") and "\n" not in message
+    assert f"would be constant: PPO with a constant ε of {clip_range:g}" in message
+    assert f"use --clip-schedule constant --clip-init {clip_range:g}" in message
+    assert all(word in message for word in words), message
+
+
+def test_settings_next_to_the_constant_ones_make_a_moving_clip_range():
+    rising = make_clip_schedule("zshape", 0.1, clip_end=0.2)  # ε_end above ε0: a rising curve, not a constant one
+    assert rising.value(0, T) == pytest.approx(0.1, abs=1e-4) and rising.value(T, T) == pytest.approx(0.2, abs=1e-4)
+    assert make_clip_schedule("linear", 0.2, clip_end=0.199).value(0, T) == 0.2
+    assert make_clip_schedule("exponential", 0.2, alpha=0.999).value(T, T) < 0.2
+    assert make_clip_schedule("movavg", 0.2, lower=0.199).lower == 0.199
+    for name in SCHEDULES:
+        make_clip_schedule(name, 0.1)  # no strategy's defaults are refused at the MuJoCo tasks' ε0
+
+
+def test_a_registered_decaying_strategy_is_refused_where_its_end_is_its_start(monkeypatch):
+    monkeypatch.setitem(SCHEDULES, "cosine", CosineClip)
+    with pytest.raises(ValueError, match="^--clip-schedule cosine with --clip-end 0.3 = --clip-init 0.3 would be "):
+        make_clip_schedule("cosine", 0.3, clip_end=0.3)
+    assert make_clip_schedule("cosine", 0.1, clip_end=0.3).value(T, T) == pytest.approx(0.3)  # rising is a strategy
+
+
+def read_before(name: str, clip_init: float) -> dict:
+    """What strategy `name` read (its attributes) before its floor followed ε0 (schedules.FLOOR), at ε0 0.2 or more."""
+    return {"constant": {}, "linear": {"clip_end": 0.0}, "exponential": {"clip_end": 0.0, "alpha": 0.99},
+            "zshape": {"clip_end": 0.1}, "movavg": {"lower": 0.1, "upper": clip_init, "window": [clip_init] * 5}}[name]
+
+
+@pytest.mark.parametrize("env_id", [env_id for env_id in envs.study_tasks(extensions=True)
+                                    if envs.task_settings(env_id).get("clip_init", Args.clip_init) >= 0.2])
+def test_the_study_tasks_keep_each_strategy_as_it_was(env_id):
+    # The nine tasks and Hopper-v5 (ε0 0.2 or 0.4): each run of theirs trains as it did before.
+    for name in ("constant", "linear", "exponential", "zshape", "movavg"):
+        config = resolve("--env-id", env_id, "--clip-schedule", name)
+        assert config["clip_init"] in (0.2, 0.4)
+        expected = {"clip_init": config["clip_init"], **read_before(name, config["clip_init"])}
+        schedule = schedules.make_clip_schedule(Args(**config))
+        assert {key: list(value) if key == "window" else value for key, value in vars(schedule).items()} == expected
+        saved = {"clip_end": config["clip_end"], "lower": config["clip_lower"], "upper": config["clip_upper"]}
+        assert saved == {key: expected.get(key) for key in saved}, name  # config.json: what the strategy used
+
+
+@pytest.mark.parametrize("env_id", ["Walker2d-v5", "HalfCheetah-v5"])
+def test_the_mujoco_tasks_at_a_clip_init_of_0_1_get_a_floor_of_0_05(env_id):
+    zshape, movavg = (resolve("--env-id", env_id, "--clip-schedule", name) for name in ("zshape", "movavg"))
+    assert zshape["clip_init"] == movavg["clip_init"] == 0.1
+    assert zshape["clip_end"] == 0.05 and zshape["clip_lower"] is None  # config.json: what each strategy used
+    assert movavg["clip_lower"] == 0.05 and movavg["clip_upper"] == 0.1 and movavg["clip_end"] is None
