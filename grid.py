@@ -3,7 +3,8 @@
     python grid.py run [OPTIONS]    what run_all.sh execs (bash run_all.sh --help lists the options)
     python grid.py task DIR N       make run N (0-based) of the task list in DIR: what a Slurm array task runs
 
-Tasks and budgets come from envs.py, strategies from schedules.py, run directories and their status from runs.py.
+Tasks and budgets come from envs.py, strategies from schedules.py, run directories and their status from runs.py,
+each run's settings (checked before any run starts) from ppo_clip.Args through runs.run_settings.
 Each run is one ppo_clip.py process, made here (--jobs at a time) or by one task of a Slurm job array. A run decides
 only when it starts whether to resume (start_flags), so that rerunning the same command, or a Slurm task that starts
 hours after it was submitted, continues whatever its directory holds by then.
@@ -12,6 +13,7 @@ hours after it was submitted, continues whatever its directory holds by then.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import re
@@ -28,6 +30,7 @@ try:
     import envs
     import runs
     import schedules
+    from ppo_clip import Args
 except ImportError as error:  # run_all.sh's one-line error, not a traceback, for a Python without the packages
     print(f"run_all.sh: error: {sys.executable} cannot import the project's modules ({error}); give --python the "
           "Python of the project's environment", file=sys.stderr)
@@ -154,6 +157,12 @@ def check(given: dict) -> Grid:
     no_repeats("--envs", env_ids)
     no_repeats("--schedules", strategies)
     no_repeats("--seeds", seeds, key=int)  # 1 and 01 are one run directory
+    for env_id, strategy in itertools.product(env_ids, strategies):  # as ppo_clip.py will check each run
+        try:
+            runs.run_settings(Args, env_id, {"clip_schedule": strategy})
+        except ValueError as error:
+            raise UsageError(f"--envs {env_id} with --schedules {strategy}: ppo_clip.py would refuse its runs, with "
+                             f"the task's settings: {error}") from None
     jobs = given.get("jobs", str(cores()))
     if not re.fullmatch("[1-9][0-9]*", jobs):
         raise UsageError(f"--jobs: '{jobs}' is not a positive integer")

@@ -230,19 +230,26 @@ def given_settings(args_class, options: argparse.Namespace) -> dict:
     return given
 
 
+def run_settings(args_class, env_id: str, given: dict):
+    """The settings of a run of `env_id` (a registered gymnasium id): `given` (fields) over the task's study settings
+    over the field defaults, with the values that its strategy resolved from them (for config.json). ValueError naming
+    the flags: a setting out of range, or settings that make_clip_schedule refuses. grid.py checks its runs here."""
+    args = args_class(**{**envs.task_settings(env_id), **given, "env_id": env_id})
+    schedule = schedules.make_clip_schedule(args)
+    args.clip_end = getattr(schedule, "clip_end", args.clip_end)
+    args.clip_lower = getattr(schedule, "lower", args.clip_lower)
+    args.clip_upper = getattr(schedule, "upper", args.clip_upper)
+    return args
+
+
 def resolve_args(args_class, options: argparse.Namespace):
     """The run's settings: given flags over the task's study settings over the field defaults, validated."""
     given = given_settings(args_class, options)
     try:
         env_id = envs.resolve_env_id(given.get("env_id", args_class.env_id))
-        args = args_class(**{**envs.task_settings(env_id), **given, "env_id": env_id,
-                             **running_options(args_class, options)})
-        schedule = schedules.make_clip_schedule(args)
+        args = run_settings(args_class, env_id, {**given, **running_options(args_class, options)})
     except ValueError as error:
         raise UsageError(str(error)) from None
-    args.clip_end = getattr(schedule, "clip_end", args.clip_end)  # what the strategy resolved, for config.json
-    args.clip_lower = getattr(schedule, "lower", args.clip_lower)
-    args.clip_upper = getattr(schedule, "upper", args.clip_upper)
     if args.pixels and args.normalize:
         raise UsageError("--pixels with --normalize: the frames stay uint8 for the CNN, which scales them by 1/255; "
                          "normalised observations would not fit; pass --no-normalize")

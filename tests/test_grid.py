@@ -107,6 +107,30 @@ def test_bad_options(argv, message):
     assert str(error.value) == message
 
 
+@pytest.mark.parametrize("strategy, key, value", [("zshape", "clip_end", 0.1), ("movavg", "clip_lower", 0.1),
+                                                  ("linear", "clip_end", 0.2), ("exponential", "clip_alpha", 1.0)])
+def test_a_task_whose_settings_hold_a_strategy_constant_stops_the_grid_before_it_starts(strategy, key, value, tmp_path,
+                                                                                        monkeypatch, capsys):
+    # Walker2d-v5's ε0 is 0.1: zshape's and movavg's old default of 0.1, as a task's setting, would hold them there.
+    monkeypatch.setitem(envs.STUDY_SETTINGS["Walker2d-v5"], key, value)
+    out = tmp_path / "grid"
+    argv = ["run", "--out", str(out), "--envs", "CartPole-v1,Walker2d-v5", "--schedules", f"constant,{strategy}"]
+    assert grid.main([*argv, "--dry-run"]) == 2  # checked with the options, before any run directory is looked at
+    printed, message = capsys.readouterr()
+    assert printed == "" and not out.exists() and len(message.splitlines()) == 1
+    assert message.startswith(f"run_all.sh: error: --envs Walker2d-v5 with --schedules {strategy}: ppo_clip.py would "
+                              f"refuse its runs, with the task's settings: --clip-schedule {strategy} with "
+                              f"{envs.flag(key)} {value:g} ")
+    assert "would be constant" in message
+
+
+def test_every_task_and_strategy_of_the_grid_is_a_run_that_ppo_clip_makes(tmp_path):
+    # The MuJoCo tasks at ε0 = 0.1 included: zshape's and movavg's floors default to min(0.1, ε0/2).
+    every_task = envs.study_tasks(extensions=True)
+    made = grid.grid_runs(checked(tmp_path, "--envs", ",".join(every_task), "--seeds", "1"))
+    assert len(made) == len(every_task) * len(schedules.SCHEDULES)
+
+
 def test_slurm_options_go_to_sbatch(tmp_path):
     options = checked(tmp_path, "--launcher", "slurm", "--dry-run", "--partition", "cpu", "--sbatch-args",
                       " --qos=low  --mem-per-cpu=4G", "--time", "1:00:00", "--jobs", "7")
