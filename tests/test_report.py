@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+import envs
 import report
 from conftest import ROOT, make_run
 from runs import NO_BOOTSTRAP_SUFFIX
@@ -332,6 +333,25 @@ def test_movavg_clip_ranges_in_the_schedule_figure(tmp_path):
     assert np.allclose(used[("movavg", "Acrobot-v1")], [[0.2, 0.15, 0.1], [0.2, 0.25, 0.3]])
     assert [report.follows_the_run(name) for name in ("constant", "linear", "exponential", "zshape", "movavg")] == [
         False, False, False, False, True]
+
+
+def test_the_schedule_figure_draws_each_mujoco_task_at_its_own_clip_init(tmp_path, monkeypatch):
+    # Walker2d-v5 and HalfCheetah-v5 start at ε0 = 0.1, a panel of their own, where zshape falls to its floor of 0.05.
+    for env_id in envs.TASK_GROUPS["mujoco"]:
+        for schedule in report.SCHEDULES:
+            make_run(tmp_path, env_id, schedule, 1, [1.0] * 5, summary=True,
+                     config={"clip_init": envs.STUDY_SETTINGS[env_id]["clip_init"]})
+    drawn = {}
+    monkeypatch.setattr(report, "save_figure", lambda figure, path: drawn.setdefault(path.name, figure))
+    report.schedule_figure(tmp_path / "schedules.png", report.load_runs(tmp_path)[0], "MuJoCo")
+    low, high = drawn["schedules.png"].axes
+    assert low.get_title() == "ε0 = 0.1: Walker2d-v5, HalfCheetah-v5" and high.get_title() == "ε0 = 0.2: Hopper-v5"
+    curves = {line.get_label(): line.get_ydata() for line in low.get_lines()}
+    assert list(curves) == ["constant", "linear", "exponential", "zshape", "movavg, Walker2d-v5 (1 seed)",
+                            "movavg, HalfCheetah-v5 (1 seed)"]
+    assert [curves["zshape"][0], curves["zshape"][-1]] == pytest.approx([0.1, 0.05], abs=1e-4)
+    hopper = {line.get_label(): line.get_ydata() for line in high.get_lines()}
+    assert [hopper["zshape"][0], hopper["zshape"][-1]] == pytest.approx([0.2, 0.1], abs=1e-4)  # as it was
 
 
 def test_runs_of_a_strategy_that_is_not_registered_here(tmp_path):
