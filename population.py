@@ -398,7 +398,6 @@ def member_settings(argv: list[str]) -> tuple[argparse.Namespace, list[ppo_clip.
         for seed in parse_seeds(population.seeds):
             args = runs.resolve_args(ppo_clip.Args, argparse.Namespace(**{**vars(options), "clip_schedule": strategy,
                                                                            "seed": seed}))
-            schedules.make_clip_schedule(args)  # the strategy's own checks, before anything is written
             settings.append(args)
             run_dirs.append(population.out / runs.default_run_dir(args.env_id, strategy, seed,
                                                                   args.truncation_bootstrap).name)
