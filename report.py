@@ -118,12 +118,15 @@ class Run:
 
 def load_runs(runs_dir: Path) -> tuple[list[Run], list[str]]:
     """The finished runs under `runs_dir`, and a line for each run that is incomplete or missing."""
-    runs, keys, problems = [], set(), []
+    runs, keys, problems = [], {}, []
     for config_path in sorted(runs_dir.rglob("config.json")):
         run_dir = config_path.parent
         config = json.loads(config_path.read_text())
         key = (config["env_id"], config["clip_schedule"], int(config["seed"]), config.get("truncation_bootstrap", True))
-        keys.add(key)
+        if key in keys:  # two runs for one cell's seed: the tables would average runs made differently
+            raise ReportError(f"{keys[key]} and {run_dir} are the same run ({key[0]} {key[1]} seed {key[2]}"
+                              f"{VARIANTS[key[3]][0]}); keep runs made another way in a directory of their own")
+        keys[key] = run_dir
         status = run_status(run_dir)
         if status != "finished":
             problems.append(f"incomplete ({status}): {run_dir.relative_to(runs_dir)}")
@@ -261,12 +264,18 @@ def improvement_probability(scores: np.ndarray, baseline_scores: np.ndarray) -> 
 def probability_of_improvement(cells: dict, tasks: list[str], schedules: list[str]) -> dict:
     """{strategy: (P(X > baseline), 95% CI)} over `tasks` (the same seed count everywhere), with rliable's stratified
     bootstrap (runs resampled within each task)."""
-    from rliable import library  # slow to import (pandas, seaborn, arch): only when needed
-
     def scores(schedule):
         return np.stack([cells[(env_id, schedule)] for env_id in tasks], axis=1)  # (seeds, tasks)
 
-    pairs = {schedule: [scores(schedule), scores(BASELINE)] for schedule in schedules if schedule != BASELINE}
+    return improvement_estimates({schedule: [scores(schedule), scores(BASELINE)] for schedule in schedules
+                                  if schedule != BASELINE})
+
+
+def improvement_estimates(pairs: dict[str, list[np.ndarray]]) -> dict:
+    """{name: (P(X > Y), 95% CI)} for each pair [X's scores, Y's scores], each (runs, tasks), rliable's stratified
+    bootstrap."""
+    from rliable import library  # slow to import (pandas, seaborn, arch): only when needed
+
     # rliable 1.2 resamples paired scores with numpy's global RNG whatever random_state says: it is seeded here, so
     # that the tables are the same on every run, and given back as it was.
     global_state = np.random.get_state()
@@ -279,8 +288,8 @@ def probability_of_improvement(cells: dict, tasks: list[str], schedules: list[st
                                                                random_state=np.random.RandomState(0))
     finally:
         np.random.set_state(global_state)
-    return {schedule: (float(np.squeeze(points[schedule])), float(intervals[schedule][0].item()),
-                       float(intervals[schedule][1].item())) for schedule in pairs}
+    return {name: (float(np.squeeze(points[name])), float(intervals[name][0].item()),
+                   float(intervals[name][1].item())) for name in pairs}
 
 
 def tally(values: list[str]) -> str:
@@ -507,6 +516,46 @@ def improvement_tables(variant: Variant) -> list[str]:
     return sections
 
 
+def comparison_table(runs: list[Run], against: list[Run], out: Path, names: tuple[str, str]) -> str:
+    """Metric II of each cell of `runs` beside the same cell (task, strategy, variant and seeds) of `against`, runs
+    made another way (a population against one process per run): each side's mean ± std, Welch's p-value, ≈ where
+    p ≥ 0.01 (both without spread: where equal), and the probability that a run of `runs` has the higher Metric II,
+    per cell and over each task's cells (rliable, 95% stratified bootstrap CI)."""
+    keyed = {(run.env_id, run.schedule, run.seed, run.truncation_bootstrap): run for run in against}
+    cells = {}
+    for run in sorted(runs, key=lambda run: run.seed):
+        other = keyed.get((run.env_id, run.schedule, run.seed, run.truncation_bootstrap))
+        if other is None:
+            raise ReportError(f"--against has no run for {run.path}")
+        cells.setdefault((run.truncation_bootstrap, run.env_id, run.schedule), []).append(
+            (run.metric_two, other.metric_two))
+    header = ["task", "strategy", "seeds", names[0], names[1], "Welch p", "agrees", f"P({names[0]} > {names[1]})"]
+    rows, by_task, tasks = [], {}, ordered_tasks({env_id for _, env_id, _ in cells})
+    for (bootstrap, env_id, schedule), pairs in sorted(cells.items(), key=lambda item: (
+            not item[0][0], tasks.index(item[0][1]), list(SCHEDULES).index(item[0][2]))):
+        ours, theirs = (np.array(side) for side in zip(*pairs, strict=True))
+        if np.ptp(ours) == np.ptp(theirs) == 0:
+            p_value = 1.0 if ours[0] == theirs[0] else 0.0
+        else:
+            p_value = float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue)
+        task = env_id + VARIANTS[bootstrap][0]
+        by_task.setdefault(task, []).append((ours, theirs))
+        rows.append([task, schedule, str(len(ours)), "{:.1f} ± {:.1f}".format(*mean_std(ours)),
+                     "{:.1f} ± {:.1f}".format(*mean_std(theirs)), f"{p_value:.3f}", "≈" if p_value >= 0.01 else "✗",
+                     f"{improvement_probability(ours[:, None], theirs[:, None]):.2f}"])
+    estimates = improvement_estimates({task: [np.stack([ours for ours, _ in pairs], axis=1),
+                                              np.stack([theirs for _, theirs in pairs], axis=1)]
+                                       for task, pairs in by_task.items()})
+    for task, (point, low, high) in estimates.items():
+        rows.append([task, "all", str(sum(len(ours) for ours, _ in by_task[task])), "", "", "", "",
+                     f"{point:.2f} ({low:.2f}-{high:.2f})"])
+    with open(out / "comparison.csv", "w", newline="") as file:
+        csv.writer(file).writerows([header, *rows])
+    return write_markdown(out / "comparison.md", header, rows, f"Metric II, {names[0]} against {names[1]}, the "
+                          "same task, strategy and seeds: Welch's p, ≈ where p ≥ 0.01, and the probability of "
+                          "the higher Metric II (all: over the task's cells, 95% CI)")
+
+
 def compute_table(variant: Variant) -> list[str]:
     rows = []
     for env_id in variant.envs:
@@ -713,7 +762,11 @@ def main(argv: list[str] | None = None) -> int:
                              "tables, with the agreement of each cell; may be given more than once")
     parser.add_argument("--readme", type=Path, action="append", default=[], help="a Markdown file whose <!-- "
                         "results/report/NAME.md --> tables are replaced by the ones just written; may be repeated")
+    parser.add_argument("--against", type=Path, help="instead of the study's tables, OUT/comparison.md: each cell "
+                        "of RUNS_DIR beside the runs of the same keys under this directory (made another way)")
     args = parser.parse_args(argv)
+    if args.against is not None:
+        return compare(args.runs_dir, args.against, args.out or args.runs_dir / "report")
     try:
         if not args.runs_dir.is_dir():
             raise ReportError(f"RUNS_DIR {args.runs_dir} is not a directory")
@@ -727,7 +780,11 @@ def main(argv: list[str] | None = None) -> int:
     except ReportError as error:
         print(f"report.py: error: {error}", file=sys.stderr)
         return 2
-    runs, problems = load_runs(args.runs_dir)
+    try:
+        runs, problems = load_runs(args.runs_dir)
+    except ReportError as error:
+        print(f"report.py: error: {error}", file=sys.stderr)
+        return 2
     for problem in problems:
         print(problem)
     if not runs:
@@ -763,6 +820,24 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for readme in args.readme:
             print(f"{update_readme(readme, out)} tables of {readme} updated")
+    except ReportError as error:
+        print(f"report.py: error: {error}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def compare(runs_dir: Path, against_dir: Path, out: Path) -> int:
+    """report.py RUNS_DIR --against DIR: comparison_table of the two directories' finished runs."""
+    try:
+        for path in (runs_dir, against_dir):
+            if not path.is_dir():
+                raise ReportError(f"{path} is not a directory")
+        (runs, problems), (against, _) = load_runs(runs_dir), load_runs(against_dir)
+        problems = [problem for problem in problems if not problem.startswith("missing")]  # cells compare alone
+        if problems or not runs:
+            raise ReportError(f"{runs_dir}: " + (problems[0] if problems else "no finished run"))
+        out.mkdir(parents=True, exist_ok=True)
+        print(comparison_table(runs, against, out, (runs_dir.name, against_dir.name)))
     except ReportError as error:
         print(f"report.py: error: {error}", file=sys.stderr)
         return 2

@@ -411,3 +411,35 @@ def test_threshold_table(tmp_path):
     assert "| CartPole-v1 | 475 | 1/2 at 0.82 | 0/1 |" in markdown
     assert "| Pendulum-v1 | -200 | 2/2 at 0.50–0.70 | 2/2 at 0.50 |" in markdown
     assert "NoThreshold-v0" not in markdown
+
+
+def test_two_runs_with_the_same_key_are_refused(tmp_path, capsys):
+    # a population's run and a single run of the same task, strategy and seed would average into one cell
+    make_run(tmp_path / "runs" / "single", "CartPole-v1", "constant", 1, [100.0] * 10, summary=True)
+    make_run(tmp_path / "runs" / "population", "CartPole-v1", "constant", 1, [90.0] * 10, summary=True)
+    assert report.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "are the same run (CartPole-v1 constant seed 1)" in err
+    assert str(tmp_path / "runs" / "population" / "CartPole-v1__constant__1") in err
+    assert str(tmp_path / "runs" / "single" / "CartPole-v1__constant__1") in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_directory_of_runs_against_another(tmp_path):
+    # each cell beside the same cell made another way: equal cells without spread agree, a shifted one does not
+    for seed in range(1, 6):
+        for root, shift in (("population", 0.0), ("single", 0.0)):
+            make_run(tmp_path / root, "CartPole-v1", "constant", seed, [500.0] * 100, summary=True)
+            make_run(tmp_path / root, "Acrobot-v1", "zshape", seed, [-90.0 + seed + shift] * 100, summary=True)
+        make_run(tmp_path / "population", "Acrobot-v1", "linear", seed, [-80.0 + 0.1 * seed] * 100, summary=True)
+        make_run(tmp_path / "single", "Acrobot-v1", "linear", seed, [-120.0 + 0.1 * seed] * 100, summary=True)
+    make_run(tmp_path / "single", "Pendulum-v1", "constant", 1, [-150.0] * 100, summary=True)  # not compared
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "population"), "--against", str(tmp_path / "single"), "--out", str(out)]) == 0
+    rows = {tuple(row[:2]): row for row in csv.reader(open(out / "comparison.csv"))}
+    assert rows[("CartPole-v1", "constant")][3:8] == ["500.0 ± 0.0", "500.0 ± 0.0", "1.000", "≈", "0.50"]
+    assert rows[("Acrobot-v1", "zshape")][5:8] == ["1.000", "≈", "0.50"]
+    assert rows[("Acrobot-v1", "linear")][6:8] == ["✗", "1.00"]
+    assert rows[("Acrobot-v1", "all")][2] == "10" and rows[("Acrobot-v1", "all")][7].startswith("0.75 (")
+    assert not any(row[0] == "Pendulum-v1" for row in rows.values())
+    assert "population against single" in (out / "comparison.md").read_text()
