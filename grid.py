@@ -40,7 +40,7 @@ HERE = Path(__file__).absolute().parent  # not resolved: the commands name the d
 SWITCHES = {"-h": "help", "--help": "help", "--dry-run": "dry_run", "--compile": "compile",
             "--no-truncation-bootstrap": "no_bootstrap", "--wait": "wait"}
 VALUE_FLAGS = ("--envs", "--schedules", "--seeds", "--jobs", "--launcher", "--timesteps-scale", "--out", "--python",
-               "--partition", "--time", "--account", "--sbatch-args")
+               "--runs-per-process", "--partition", "--time", "--account", "--sbatch-args")
 SBATCH_FLAGS = ("--partition", "--time", "--account")  # passed on to sbatch as FLAG=VALUE
 NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
 
@@ -72,6 +72,10 @@ def usage() -> str:
                          OUT/ENV__SCHEDULE__SEED__no-truncation-bootstrap
   --compile              pass --compile to every run: torch.compile the loss, ~15-25% faster updates for the MLP
                          tasks after 20-60 s of compilation per run (worth it for the 1e6 and 2e6 step budgets)
+  --runs-per-process N   train up to N runs of a task that have not started in one process (population.py): each
+                         is the run it would be alone, for a fraction of the core-hours; 1 (the default): one
+                         process per run. Interrupted runs resume as they were made; --compile is for the
+                         single runs, and pixel tasks (CarRacing) always run one per process
   --python PATH          the Python to run with (default: $PYTHON, or python3 from PATH)
  slurm only:
   --partition P, --time T, --account A
@@ -97,6 +101,7 @@ class Grid:
     compile: bool
     no_bootstrap: bool
     wait: bool
+    runs_per_process: int = 1
 
 
 def parse(argv: list[str]) -> dict:
@@ -166,6 +171,9 @@ def check(given: dict) -> Grid:
     jobs = given.get("jobs", str(cores()))
     if not re.fullmatch("[1-9][0-9]*", jobs):
         raise UsageError(f"--jobs: '{jobs}' is not a positive integer")
+    runs_per_process = given.get("runs_per_process", "1")
+    if not re.fullmatch("[1-9][0-9]*", runs_per_process):
+        raise UsageError(f"--runs-per-process: '{runs_per_process}' is not a positive integer")
     launcher = given.get("launcher", "local")
     if launcher not in ("local", "slurm"):
         raise UsageError(f"--launcher: '{launcher}'; allowed: local, slurm")
@@ -181,7 +189,7 @@ def check(given: dict) -> Grid:
     return Grid(env_ids=env_ids, schedules=strategies, seeds=[int(seed) for seed in seeds], out=out, scale=scale,
                 jobs=int(jobs), launcher=launcher, sbatch=given["sbatch"], dry_run=given.get("dry_run", False),
                 compile=given.get("compile", False), no_bootstrap=given.get("no_bootstrap", False),
-                wait=given.get("wait", False))
+                wait=given.get("wait", False), runs_per_process=int(runs_per_process))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -239,22 +247,104 @@ def problem(run: Run, found: str) -> str | None:
     return None
 
 
-def start_flags(run_dir: Path) -> list[str]:
-    """How a run starts, from what its directory holds when it starts: --resume from a checkpoint, --overwrite the
-    files of a run that stopped before its first checkpoint (ppo_clip.py refuses them otherwise), or a fresh start."""
-    if (run_dir / "checkpoint.pt").exists():
+def start_flags(run_dirs: list[Path]) -> list[str]:
+    """How a task starts, from what its directories hold when it starts: --resume from checkpoints, --overwrite the
+    files of runs that stopped before their first checkpoint (ppo_clip.py and population.py refuse them otherwise),
+    or a fresh start."""
+    if all((run_dir / "checkpoint.pt").exists() for run_dir in run_dirs):
         return ["--resume"]
-    return ["--overwrite"] if runs.run_files(run_dir) else []
+    return ["--overwrite"] if any(runs.run_files(run_dir) for run_dir in run_dirs) else []
 
 
-def write_task_list(out: Path, pending: list[Run]) -> Path:
-    """OUT/.grid/TIME.XXXXXXXX/: commands.txt and run_dirs.txt (line N+1: run N) and task.sh N, which makes run N.
-    One directory per invocation, so that the tasks of an array still queued from an earlier one read their own."""
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """What one process makes (one task of a Slurm array): a run, or a population of runs of one task."""
+
+    run_dirs: list[Path]
+    command: list[str]  # before start_flags
+
+    @property
+    def log_name(self) -> str:
+        first = self.run_dirs[0].name
+        return f"{first}.log" if len(self.run_dirs) == 1 else f"population__{first}__and_{len(self.run_dirs) - 1}.log"
+
+
+def population_command(grid: Grid, env_id: str, members: list[tuple[str, int]], budget: int) -> list[str]:
+    command = [sys.executable, str(HERE / "population.py"), "--env-id", env_id, "--members",
+               ",".join(f"{strategy}:{seed}" for strategy, seed in members), "--out", str(grid.out)]
+    if grid.scale != "1":
+        command += ["--total-timesteps", str(budget)]
+    return command + (["--no-truncation-bootstrap"] if grid.no_bootstrap else [])
+
+
+def interrupted_population(run_dir: Path) -> list[str]:
+    """The members of the population that the interrupted run in `run_dir` was last trained in, with their steps."""
+    try:
+        state = runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume")
+    except runs.UsageError:
+        return []
+    return state.get("sessions", [{}])[-1].get("population_members", [])
+
+
+def pack(grid: Grid, pending: list[Run], found: dict[Path, str]) -> list[Task]:
+    """The processes that make the pending runs. With --runs-per-process N, runs of a task that have not started go
+    into populations of up to N; an interrupted population resumes as one where all its members are interrupted
+    at one step (else, as every other run that has started, its members resume alone)."""
+    single = [Task([run.run_dir], run.command) for run in pending]
+    if grid.runs_per_process == 1:
+        return single
+    by_dir, tasks, packed = {run.run_dir: run for run in pending}, [], set()
+    for run in pending:
+        if found[run.run_dir] != "interrupted" or run.run_dir in packed:
+            continue
+        members = [grid.out / name for name in interrupted_population(run.run_dir)]
+        if members and all(found.get(member) == "interrupted" for member in members) and len(
+                {checkpoint_step(member) for member in members}) == 1:
+            tasks.append(Task(members, population_command(grid, run_env(run), [run_member(by_dir[m]) for m in members],
+                                                          run.budget)))
+            packed.update(members)
+    fresh = {}
+    for run, task in zip(pending, single, strict=True):
+        if run.run_dir in packed:
+            continue
+        if found[run.run_dir] != "absent" or envs.STUDY_SETTINGS[run_env(run)].get("pixels"):
+            tasks.append(task)
+        else:
+            fresh.setdefault(run_env(run), []).append(run)
+    for env_id, env_runs in fresh.items():
+        count = -(-len(env_runs) // grid.runs_per_process)  # populations of even sizes, none above N
+        for chunk in (env_runs[len(env_runs) * k // count:len(env_runs) * (k + 1) // count] for k in range(count)):
+            tasks.append(Task([run.run_dir for run in chunk], population_command(
+                grid, env_id, [run_member(run) for run in chunk], chunk[0].budget)) if len(chunk) > 1 else
+                Task([chunk[0].run_dir], chunk[0].command))
+    return tasks
+
+
+def run_env(run: Run) -> str:
+    return run.command[run.command.index("--env-id") + 1]
+
+
+def run_member(run: Run) -> tuple[str, int]:
+    command = run.command
+    return command[command.index("--clip-schedule") + 1], int(command[command.index("--seed") + 1])
+
+
+def checkpoint_step(run_dir: Path) -> int | None:
+    try:
+        return runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume")["global_step"]
+    except runs.UsageError:
+        return None
+
+
+def write_task_list(out: Path, tasks: list[Task]) -> Path:
+    """OUT/.grid/TIME.XXXXXXXX/: commands.txt and run_dirs.txt (line N+1: task N, its run directories) and task.sh N,
+    which makes task N. One directory per invocation, so that the tasks of an array still queued from an earlier one
+    read their own."""
     (out / "logs").mkdir(parents=True, exist_ok=True)
     (out / ".grid").mkdir(exist_ok=True)
     directory = Path(tempfile.mkdtemp(prefix=time.strftime("%Y%m%dT%H%M%S.", time.gmtime()), dir=out / ".grid"))
-    (directory / "commands.txt").write_text("".join(shlex.join(run.command) + "\n" for run in pending))
-    (directory / "run_dirs.txt").write_text("".join(f"{run.run_dir}\n" for run in pending))
+    (directory / "commands.txt").write_text("".join(shlex.join(task.command) + "\n" for task in tasks))
+    (directory / "run_dirs.txt").write_text("".join(shlex.join(map(str, task.run_dirs)) + "\n" for task in tasks))
     task = shlex.join([sys.executable, str(HERE / "grid.py"), "task", str(directory)])
     (directory / "task.sh").write_text("#!/usr/bin/env bash\n# Make run number $1 (0-based) of commands.txt.\n"
                                        f'exec {task} "$1"\n')
@@ -262,10 +352,11 @@ def write_task_list(out: Path, pending: list[Run]) -> Path:
 
 
 def task_command(directory: Path, n: int) -> tuple[list[str], Path]:
-    """Run n of the task list in `directory`: its command with its start_flags as of now, and its log file."""
+    """Task n of the task list in `directory`: its command with its start_flags as of now, and its log file."""
     command = shlex.split((directory / "commands.txt").read_text().splitlines()[n])
-    run_dir = Path((directory / "run_dirs.txt").read_text().splitlines()[n])
-    return command + start_flags(run_dir), run_dir.parent / "logs" / f"{run_dir.name}.log"
+    task = Task([Path(name) for name in shlex.split((directory / "run_dirs.txt").read_text().splitlines()[n])],
+                command)
+    return command + start_flags(task.run_dirs), task.run_dirs[0].parent / "logs" / task.log_name
 
 
 def open_log(path: Path, command: list[str]):
@@ -367,18 +458,20 @@ def make(grid: Grid) -> int:
         return 2
     pending = [run for run, run_status in zip(every_run, found, strict=True) if run_status != "finished"]
     skipped = len(every_run) - len(pending)
+    tasks = pack(grid, pending, {run.run_dir: run_status for run, run_status in zip(every_run, found, strict=True)})
+    processes = f" in {len(tasks)} processes" if len(tasks) < len(pending) else ""
     if grid.dry_run:
-        for run in pending:
-            print(shlex.join(run.command + start_flags(run.run_dir)))
-        say(f"{len(pending)} runs to make, {skipped} finished runs skipped (dry run: nothing started)")
+        for task in tasks:
+            print(shlex.join(task.command + start_flags(task.run_dirs)))
+        say(f"{len(pending)} runs to make{processes}, {skipped} finished runs skipped (dry run: nothing started)")
         return 0
-    say(f"{len(pending)} runs to make, {skipped} finished runs skipped; out: {grid.out}")
+    say(f"{len(pending)} runs to make{processes}, {skipped} finished runs skipped; out: {grid.out}")
     if not pending:
         return report(grid.out)
-    directory = write_task_list(grid.out, pending)
+    directory = write_task_list(grid.out, tasks)
     if grid.launcher == "slurm":
-        return submit(grid, directory, len(pending))
-    code = run_here(directory, len(pending), grid.jobs)
+        return submit(grid, directory, len(tasks))
+    code = run_here(directory, len(tasks), grid.jobs)
     if code > 1:
         say("stopped: the runs that were running saved a checkpoint; rerun the same command to continue")
         return code

@@ -2,6 +2,7 @@
 
     python population.py --env-id Pendulum-v1 --clip-schedules constant,zshape --seeds 1,2,3 --out runs/population
     python population.py --env-id CartPole-v1 --seeds 1-5 --out runs/pop --resume      # continue it after Ctrl-C
+    python population.py --env-id Acrobot-v1 --members constant:4,zshape:1 --out runs  # any runs of one task
 
 On the MLP tasks a single run spends most of its time in per-operation overhead, not arithmetic: a Pendulum
 gradient step on the 64×64 networks costs about a millisecond, its matrix products a few microseconds of that. A
@@ -373,6 +374,7 @@ def population_parser() -> argparse.ArgumentParser:
     parser.add_argument("--clip-schedules", default="constant",
                         help=f"comma list of strategies (default: constant): {', '.join(schedules.SCHEDULES)}")
     parser.add_argument("--seeds", default="1", help="seeds: a comma list or ranges, as 1,2,3 or 1-5 (default: 1)")
+    parser.add_argument("--members", help="instead of --clip-schedules × --seeds: the runs as STRATEGY:SEED,...")
     parser.add_argument("--out", type=Path, default=Path("runs"), help="the members' run directories go here, "
                         "as OUT/ENV__SCHEDULE__SEED (default: runs)")
     return parser
@@ -383,26 +385,41 @@ def member_settings(argv: list[str]) -> tuple[argparse.Namespace, list[ppo_clip.
     UsageError for a population that cannot be made."""
     population, rest = population_parser().parse_known_args(argv)
     options = runs.build_parser(ppo_clip.Args).parse_args(rest)
-    for flag in ("clip_schedule", "seed", "run_dir", "checkpoint", "eval_only", "overwrite"):
+    for flag in ("clip_schedule", "seed", "run_dir", "checkpoint", "eval_only"):
         if getattr(options, flag) not in (None, False):
             raise runs.UsageError(f"{envs.flag(flag)} is not for a population: its members come from --clip-schedules "
-                                  "and --seeds, their directories from --out")
+                                  "and --seeds (or --members), their directories from --out")
+    settings, run_dirs = [], []
+    for strategy, seed in members_of(population):
+        args = runs.resolve_args(ppo_clip.Args, argparse.Namespace(**{**vars(options), "clip_schedule": strategy,
+                                                                       "seed": seed}))
+        settings.append(args)
+        run_dirs.append(population.out / runs.default_run_dir(args.env_id, strategy, seed,
+                                                              args.truncation_bootstrap).name)
+    check_members(settings)
+    return options, settings, run_dirs
+
+
+def members_of(population: argparse.Namespace) -> list[tuple[str, int]]:
+    """(strategy, seed) of each member: --members, or every strategy of --clip-schedules with every seed of --seeds."""
+    if population.members is not None:
+        members = []
+        for part in population.members.split(","):
+            strategy, _, seed = part.partition(":")
+            if strategy not in schedules.SCHEDULES or not seed.isdigit():
+                raise runs.UsageError(f"--members: {part!r} is not STRATEGY:SEED with a strategy of "
+                                      f"{', '.join(schedules.SCHEDULES)} and a seed >= 0")
+            members.append((strategy, int(seed)))
+        if len(set(members)) < len(members):
+            raise runs.UsageError(f"--members {population.members}: a run is given twice")
+        return members
     strategies = population.clip_schedules.split(",")
     if unknown := [name for name in strategies if name not in schedules.SCHEDULES]:
         raise runs.UsageError(f"--clip-schedules: unknown strategy {unknown[0]!r}; choose from "
                               f"{', '.join(schedules.SCHEDULES)}")
     if len(set(strategies)) < len(strategies):
         raise runs.UsageError(f"--clip-schedules {population.clip_schedules}: a strategy is given twice")
-    settings, run_dirs = [], []
-    for strategy in strategies:
-        for seed in parse_seeds(population.seeds):
-            args = runs.resolve_args(ppo_clip.Args, argparse.Namespace(**{**vars(options), "clip_schedule": strategy,
-                                                                           "seed": seed}))
-            settings.append(args)
-            run_dirs.append(population.out / runs.default_run_dir(args.env_id, strategy, seed,
-                                                                  args.truncation_bootstrap).name)
-    check_members(settings)
-    return options, settings, run_dirs
+    return [(strategy, seed) for strategy in strategies for seed in parse_seeds(population.seeds)]
 
 
 def check_members(settings: list[ppo_clip.Args]) -> None:
@@ -442,9 +459,10 @@ def make_member(args: ppo_clip.Args, run_dir: Path, resume: bool, device: torch.
                   schedules.make_clip_schedule(args), generator, vec_env)
 
 
-def prepare(settings, run_dirs, resume: bool) -> None:
-    """New runs: their directories made (and refused if they hold a run); a resumed population: every member
-    interrupted at the same step."""
+def prepare(settings, run_dirs, resume: bool, overwrite: bool) -> None:
+    """New runs: their directories made (refused if they hold a run, unless `overwrite`, which starts members over
+    that stopped before the population's first checkpoint); a resumed population: every member interrupted at the
+    same step."""
     if resume:
         status = {run_dir: runs.run_status(run_dir) for run_dir in run_dirs}
         if not_interrupted := [f"{run_dir} ({found})" for run_dir, found in status.items() if found != "interrupted"]:
@@ -455,12 +473,13 @@ def prepare(settings, run_dirs, resume: bool) -> None:
             raise runs.UsageError(f"--resume: the members' checkpoints are at different steps ({sorted(steps)}): "
                                   "they were not one population; resume each as a single run")
         return
-    if held := [run_dir for run_dir in run_dirs if runs.run_files(run_dir)]:
+    if held := [run_dir for run_dir in run_dirs if runs.run_files(run_dir)
+                and (not overwrite or runs.run_status(run_dir) != "started")]:
         raise runs.UsageError(f"{held[0]} already holds a run: a population packs only runs that have not started "
                               "(continue an interrupted population with --resume, a single run with ppo_clip.py "
-                              "--resume)")
+                              "--resume; --overwrite starts over only members that have no checkpoint)")
     for args, run_dir in zip(settings, run_dirs, strict=True):
-        run_dir.mkdir(parents=True, exist_ok=True)
+        runs.prepare_run_dir(run_dir, overwrite)
         (run_dir / "config.json").write_text(runs.config_json(args))
 
 
@@ -477,7 +496,9 @@ def main(argv: list[str] | None = None) -> int:
         device = runs.resolve_device(options.device)
         if len(set(run_dirs)) < len(run_dirs):
             raise runs.UsageError("two members would share a run directory")
-        prepare(settings, run_dirs, options.resume)
+        if options.resume and options.overwrite:
+            raise runs.UsageError("--resume and --overwrite exclude each other")
+        prepare(settings, run_dirs, options.resume, options.overwrite)
         torch.set_num_threads(settings[0].torch_threads)
         members = [make_member(args, run_dir, options.resume, device) for args, run_dir in zip(settings, run_dirs,
                                                                                              strict=True)]
@@ -492,8 +513,9 @@ def main(argv: list[str] | None = None) -> int:
                                                        member.schedule, device,
                                                        -(-args.total_timesteps // batch_size) * batch_size))
             member.global_step, _, member.next_obs = run
-        for member in members:
-            member.run.sessions[-1]["population"] = len(members)
+        for member in members:  # the session record says how the run was made, and with which others
+            member.run.sessions[-1].update(population=len(members),
+                                           population_members=[other.run_dir.name for other in members])
         population = Population(members, device)
         try:
             states = population.train()

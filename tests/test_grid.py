@@ -100,6 +100,7 @@ def test_directories_in_the_way_stop_the_grid_before_it_starts(tmp_path, capsys)
     (["--wait"], "--partition, --time, --account, --sbatch-args and --wait need --launcher slurm"),
     (["--out"], "--out needs a value"),
     (["--out=x"], "unknown option '--out=x' (see --help)"),
+    (["--runs-per-process", "0"], "--runs-per-process: '0' is not a positive integer"),
 ])
 def test_bad_options(argv, message):
     with pytest.raises(grid.UsageError) as error:
@@ -141,7 +142,7 @@ def test_slurm_options_go_to_sbatch(tmp_path):
 def test_a_run_starts_as_its_directory_stands_when_it_starts(tmp_path):
     run_dir = tmp_path / "CartPole-v1__linear__1"
     [run] = grid.grid_runs(checked(tmp_path, "--envs", "CartPole-v1", "--schedules", "linear", "--seeds", "1"))
-    directory = grid.write_task_list(tmp_path, [run])
+    directory = grid.write_task_list(tmp_path, [grid.Task([run.run_dir], run.command)])
     assert directory.parent == tmp_path / ".grid" and (tmp_path / "logs").is_dir()
     assert grid.task_command(directory, 0) == (run.command, tmp_path / "logs" / "CartPole-v1__linear__1.log")
     run_dir.mkdir()
@@ -176,7 +177,7 @@ def task_list(out, *stand_ins):
     """A task list of stand-ins for runs: (name, exit code, seconds) each."""
     (out / "stand_in.py").write_text(STAND_IN)
     return grid.write_task_list(out, [
-        grid.Run(out / name, 1, [sys.executable, str(out / "stand_in.py"), str(out / name), str(code), str(seconds)])
+        grid.Task([out / name], [sys.executable, str(out / "stand_in.py"), str(out / name), str(code), str(seconds)])
         for name, code, seconds in stand_ins])
 
 
@@ -224,3 +225,66 @@ def test_a_slurm_task_becomes_the_run(tmp_path):
     assert finish(process)[0] == 4
     assert (tmp_path / "logs" / "b.log").read_text().splitlines()[1:] == [f"started {process.pid}"]
     assert not (tmp_path / "a").exists()
+
+
+def test_runs_per_process_packs_only_runs_that_have_not_started(tmp_path, capsys):
+    out = tmp_path / "grid"
+    finished, interrupted, started = (out / f"CartPole-v1__constant__{seed}" for seed in (1, 2, 3))
+    checkpoint(finished, finished=True)
+    (finished / "eval.json").write_text("{}")
+    checkpoint(interrupted, finished=False)
+    started.mkdir()
+    (started / "episodes.csv").write_text("global_step,return,length\n")
+    assert grid.make(checked(out, "--envs", "CartPole-v1,CarRacing-v3", "--schedules", "constant,zshape",
+                             "--seeds", "1,2,3,4", "--runs-per-process", "3", "--compile", "--dry-run")) == 0
+    printed, messages = capsys.readouterr()
+    lines = [shlex.split(line) for line in printed.splitlines()]
+    singles = [words for words in lines if words[1].endswith("ppo_clip.py")]
+    populations = [words for words in lines if words[1].endswith("population.py")]
+    assert {(words[words.index("--env-id") + 1], words[-1]) for words in singles if "CartPole-v1" in words} == {
+        ("CartPole-v1", "--resume"), ("CartPole-v1", "--overwrite")}  # the runs that have started, alone
+    assert sum("CarRacing-v3" in words for words in singles) == 8  # pixels: one process per run
+    assert all("--compile" in words for words in singles) and not any("--compile" in words for words in populations)
+    members = [words[words.index("--members") + 1] for words in populations]
+    assert members == ["constant:4,zshape:1", "zshape:2,zshape:3,zshape:4"]  # even sizes, at most 3
+    assert all(words[words.index("--out") + 1] == str(out) and words[-1] != "--resume" for words in populations)
+    assert messages == "run_all.sh: 15 runs to make in 12 processes, 1 finished runs skipped (dry run: nothing " \
+                       "started)\n"
+
+
+def population_checkpoint(run_dir, step, members):
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps({"total_timesteps": 100_000}))
+    torch.save({"format": runs.CHECKPOINT_FORMAT, "finished": False, "global_step": step,
+                "sessions": [{"population": len(members), "population_members": members}]}, run_dir / "checkpoint.pt")
+
+
+@pytest.mark.parametrize("steps, resumed", [((2048, 2048), "population"), ((2048, 4096), "alone")])
+def test_an_interrupted_population_resumes_as_one_where_its_members_are_at_one_step(steps, resumed, tmp_path,
+                                                                                       capsys):
+    out, names = tmp_path / "grid", ["CartPole-v1__zshape__1", "CartPole-v1__zshape__2"]
+    for name, step in zip(names, steps, strict=True):
+        population_checkpoint(out / name, step, names)
+    assert grid.make(checked(out, "--envs", "CartPole-v1", "--schedules", "zshape", "--seeds", "1,2",
+                             "--runs-per-process", "4", "--dry-run")) == 0
+    lines = [shlex.split(line) for line in capsys.readouterr().out.splitlines()]
+    assert all(words[-1] == "--resume" for words in lines)
+    if resumed == "population":
+        assert len(lines) == 1 and lines[0][lines[0].index("--members") + 1] == "zshape:1,zshape:2"
+    else:
+        assert len(lines) == 2 and all(words[1].endswith("ppo_clip.py") for words in lines)
+
+
+def test_a_population_task_starts_as_its_members_stand(tmp_path):
+    out = tmp_path / "grid"
+    members = [out / "CartPole-v1__constant__1", out / "CartPole-v1__constant__2"]
+    directory = grid.write_task_list(out, [grid.Task(members, ["python", "population.py"])])
+    assert grid.task_command(directory, 0) == (["python", "population.py"],
+                                               out / "logs" / "population__CartPole-v1__constant__1__and_1.log")
+    members[0].mkdir()
+    (members[0] / "episodes.csv").write_text("global_step,return,length\n")  # stopped before the first checkpoint
+    assert grid.task_command(directory, 0)[0][-1] == "--overwrite"
+    for member in members:
+        member.mkdir(exist_ok=True)
+        torch.save({"format": runs.CHECKPOINT_FORMAT, "finished": False}, member / "checkpoint.pt")
+    assert grid.task_command(directory, 0)[0][-1] == "--resume"

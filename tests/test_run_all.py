@@ -1,5 +1,6 @@
 """run_all.sh: the grid, its filters, skipping finished runs, resuming interrupted ones, and Slurm."""
 
+import json
 import os
 import shutil
 import signal
@@ -215,3 +216,34 @@ def test_scaled_runs_do_not_pass_for_the_study(tmp_path):
 def test_repeated_items_are_refused(tmp_path):
     result = run_all("--dry-run", "--out", tmp_path, "--seeds", "1,2,1")
     assert result.returncode == 2 and "'1' is given twice" in result.stderr
+
+
+def test_runs_per_process_trains_populations_whose_members_are_runs(tmp_path):
+    out = tmp_path / "grid"
+    result = run_all("--out", out, "--envs", "CartPole-v1", "--schedules", "constant,zshape", "--seeds", "1,2",
+                     "--timesteps-scale", "0.02", "--runs-per-process", "4", "--jobs", "1")
+    assert result.returncode == 0, result.stderr
+    assert "4 runs to make in 1 processes" in result.stderr
+    for schedule, seed in ((s, seed) for s in ("constant", "zshape") for seed in (1, 2)):
+        run_dir = out / f"CartPole-v1__{schedule}__{seed}"
+        summary = json.loads((run_dir / "summary.json").read_text())
+        assert summary["finished"] and summary["sessions"][0]["population"] == 4
+        assert (run_dir / "eval.json").exists()
+    assert (out / "logs" / "population__CartPole-v1__constant__1__and_3.log").exists()
+    assert (out / "report" / "report.md").exists()
+    again = run_all("--out", out, "--envs", "CartPole-v1", "--schedules", "constant,zshape", "--seeds", "1,2",
+                    "--timesteps-scale", "0.02", "--runs-per-process", "4", "--dry-run")
+    assert "0 runs to make, 4 finished runs skipped" in again.stderr
+
+
+@requires_slurm
+def test_slurm_array_task_per_population(tmp_path):
+    out = tmp_path / "slurm"
+    result = run_all("--launcher", "slurm", "--wait", "--out", out, "--envs", "CartPole-v1", "--schedules",
+                     "constant,linear", "--seeds", "1", "--timesteps-scale", "0.01", "--runs-per-process", "2",
+                     "--time", "00:10:00")
+    assert result.returncode == 0, result.stderr + result.stdout
+    for schedule in ("constant", "linear"):
+        assert json.loads((out / f"CartPole-v1__{schedule}__1" / "summary.json").read_text())["sessions"][0][
+            "population"] == 2
+    assert len(list((out / "logs").glob("slurm-*_*.out"))) == 1  # one array task for the population
