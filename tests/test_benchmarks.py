@@ -59,6 +59,8 @@ def test_throughput_runs_both_implementations_on_the_same_work(tmp_path):
     ("breakdown.py", ["--repeats", "0"], ["--repeats", "at least 1"]),
     ("throughput.py", ["--task", "Foo-v0"], ["--task 'Foo-v0'", "CarRacing-v3"]),
     ("throughput.py", ["--iterations", "0"], ["--iterations", "at least 1"]),
+    ("population.py", ["--task", "Foo-v0"], ["--task 'Foo-v0'", "CartPole-v1"]),
+    ("population.py", ["--sizes", "1,x"], ["--sizes", "'1,x'"]),
 ])
 def test_bad_options_name_the_flag(script, args, words):
     process = subprocess.run([sys.executable, f"benchmarks/{script}", *args], cwd=ROOT, capture_output=True,
@@ -80,3 +82,19 @@ def test_sb3_learning_writes_its_episodes_as_ppo_clip_does(tmp_path):
     steps = [int(step) for step, _, _ in rows]
     assert steps == sorted(steps) and steps[-1] <= 2048
     assert result.stdout.startswith(f"SB3 PPO on CartPole-v1, seed 1: {len(rows)} episodes, Metric I ")
+
+
+def test_population_benchmark_times_populations_and_single_runs(tmp_path):
+    out = tmp_path / "population.json"
+    process = subprocess.run([sys.executable, "benchmarks/population.py", "--task", "CartPole-v1", "--iterations", "1",
+                              "--sizes", "2,1", "--singles", "1", "--json", str(out)], cwd=ROOT, capture_output=True,
+                             text=True)
+    assert process.returncode == 0, process.stderr[-3000:]
+    results = json.loads(out.read_text())
+    assert [population["size"] for population in results["populations"]] == [1, 2]
+    largest = results["populations"][-1]
+    assert largest["steps"] == 256 and all(seconds > 0 for seconds in largest["pieces"].values())
+    assert sum(largest["pieces"].values()) == pytest.approx(largest["seconds"])
+    single = results["singles"][0]
+    ratio = 3600 * 2 / largest["seconds"] * single / 3600
+    assert f"{ratio:.2f}×" in process.stdout and "where the time of N = 2 goes" in process.stdout
