@@ -12,7 +12,8 @@ whose files end in __no-truncation-bootstrap), tables as NAME.md and NAME.csv, a
     metric_I, metric_II       Metric I (mean return of all training episodes) and II (of the last 100): task ×
                               strategy, mean ± std over seeds
     metric_I_vs_REF, ...      with --reference: ours beside the reference's cell ("—" if it has none), and a mark
-    best_counts               per strategy and metric: in how many tasks it had the best mean
+    best_counts               per strategy and metric: in how many tasks it had the best mean (of those where every
+                              strategy ran; a tie counts for each tied strategy)
     threshold                 per task × strategy: how many runs the mean of 100 consecutive training episodes takes
                               to the task's threshold (THRESHOLDS, else gymnasium's reward_threshold), and when
     welch_ci                  95% Welch t interval of Metric II(strategy) − Metric II(constant), per task
@@ -414,15 +415,18 @@ def headline_table(variants: list[Variant], out: Path) -> str:
 
 
 def best_count_table(variant: Variant) -> list[str]:
-    """Per strategy, the number of tasks where its mean was the highest (ties count for each tied strategy)."""
+    """Per strategy, the number of tasks where its mean was the highest, over the tasks where every strategy has runs
+    (a task where only some ran would credit those); a tie counts for each tied strategy."""
     counts = {label: dict.fromkeys(variant.schedules, 0) for label in variant.cells}
-    for (label, cells), env_id in itertools.product(variant.cells.items(), variant.envs):
-        means = {s: cells[(env_id, s)].mean() for s in variant.schedules if (env_id, s) in cells}
+    tasks = [env_id for env_id in variant.envs if all((env_id, s) in variant.cells["I"] for s in variant.schedules)]
+    for (label, cells), env_id in itertools.product(variant.cells.items(), tasks):
+        means = {s: cells[(env_id, s)].mean() for s in variant.schedules}
         for schedule, mean in means.items():
             counts[label][schedule] += bool(np.isclose(mean, max(means.values())))
     rows = [[schedule, *(str(counts[label][schedule]) for label in variant.cells)] for schedule in variant.schedules]
     return [variant.write("best_counts", ["strategy", "Metric I", "Metric II"], rows,
-                          "Tasks in which each strategy had the best mean")]
+                          f"Tasks in which each strategy had the best mean, of the {len(tasks)} where every strategy "
+                          "ran (a tie counts for each tied strategy)")]
 
 
 def reward_threshold(env_id: str) -> float | None:
@@ -439,8 +443,9 @@ def reached_at(run: Run, threshold: float) -> int | None:
     """The global step of the first episode that brings the mean of the last 100 episodes to `threshold`."""
     if len(run.returns) < LAST_EPISODES:
         return None
-    means = np.convolve(run.returns, np.ones(LAST_EPISODES) / LAST_EPISODES, mode="valid")
-    reached = np.flatnonzero(means >= threshold)
+    # Sums, not means: a window of integer returns whose mean is exactly the threshold stays exactly at it.
+    sums = np.convolve(run.returns, np.ones(LAST_EPISODES), mode="valid")
+    reached = np.flatnonzero(sums >= threshold * LAST_EPISODES)
     return int(run.steps[reached[0] + LAST_EPISODES - 1]) if len(reached) else None
 
 
@@ -537,7 +542,9 @@ def comparison_table(runs: list[Run], against: list[Run], out: Path, names: tupl
         if np.ptp(ours) == np.ptp(theirs) == 0:
             p_value = 1.0 if ours[0] == theirs[0] else 0.0
         else:
-            p_value = float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue)
+            with warnings.catch_warnings():  # scipy's notice when the values are all but equal: the p-value stands
+                warnings.simplefilter("ignore", RuntimeWarning)
+                p_value = float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue)
         task = env_id + VARIANTS[bootstrap][0]
         by_task.setdefault(task, []).append((ours, theirs))
         rows.append([task, schedule, str(len(ours)), "{:.1f} ± {:.1f}".format(*mean_std(ours)),

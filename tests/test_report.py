@@ -443,3 +443,30 @@ def test_a_directory_of_runs_against_another(tmp_path):
     assert rows[("Acrobot-v1", "all")][2] == "10" and rows[("Acrobot-v1", "all")][7].startswith("0.75 (")
     assert not any(row[0] == "Pendulum-v1" for row in rows.values())
     assert "population against single" in (out / "comparison.md").read_text()
+
+
+def test_a_window_whose_mean_is_exactly_the_threshold_reaches_it(tmp_path):
+    # 100 integer returns summing to exactly -10,000, whose mean as a rolling sum of returns / 100 lands a hair below
+    rng = np.random.default_rng(0)
+    while True:
+        returns = rng.integers(-500, -60, 100).astype(float)
+        returns[-1] += -10_000 - returns.sum()
+        if np.convolve(returns, np.ones(100) / 100, mode="valid")[0] < -100:
+            break
+    run = report.Run("Acrobot-v1", "linear", 4, 10_000, np.arange(1, 101) * 10, returns, tmp_path)
+    assert report.reached_at(run, -100.0) == 1000  # the 100th episode's step
+
+
+def test_best_counts_leave_out_tasks_where_a_strategy_has_not_run(tmp_path):
+    for seed in (1, 2, 3):
+        for schedule, level in (("constant", 100.0), ("zshape", 90.0)):
+            make_run(tmp_path / "runs", "CartPole-v1", schedule, seed, [level] * 100, summary=True)
+        make_run(tmp_path / "runs", "Hopper-v5", "constant", seed, [1000.0] * 100, summary=True)  # only constant
+        for schedule in ("constant", "zshape"):
+            make_run(tmp_path / "runs", "Acrobot-v1", schedule, seed, [-80.0] * 100, summary=True)  # a tie
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    counts = {row[0]: row[1:] for row in read_csv(out / "best_counts.csv")[1:]}
+    assert counts == {"constant": ["2", "2"], "zshape": ["1", "1"]}
+    assert "of the 2 where every strategy ran (a tie counts for each tied strategy)" in (
+        out / "best_counts.md").read_text()

@@ -63,3 +63,17 @@ def test_report_rebuilds_the_committed_tables_exactly(tmp_path):
         assert (out / name).read_text() == held.stdout, name
     figures = sorted(path.name for path in committed if path.suffix == ".png")
     assert figures == sorted(path.name for path in out.glob("*.png"))
+
+
+@pytest.mark.slow  # reads the check's runs and the committed single runs
+def test_the_population_check_rebuilds_its_comparison_exactly(tmp_path):
+    # checks/population: populations of the study's tasks beside the committed single runs of the same keys
+    check = ROOT / "checks" / "population"
+    listed = subprocess.run(["git", "ls-files", str(check)], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode != 0 or not listed.stdout:
+        pytest.skip("not a git checkout")
+    out = tmp_path / "report"
+    assert report.main([str(check), "--against", str(committed_runs(tmp_path)), "--out", str(out)]) == 0
+    held = subprocess.run(["git", "show", ":checks/population/report/comparison.md"], cwd=ROOT, capture_output=True,
+                          text=True)
+    assert (out / "comparison.md").read_text() == held.stdout
