@@ -286,7 +286,7 @@ class Population:
                       for _ in self.members]
         rows = torch.arange(n, device=self.device).unsqueeze(1)
         for epoch in range(args.update_epochs):
-            permutations = torch.stack([torch.randperm(batch_size, generator=member.generator).to(self.device)
+            permutations = torch.stack([torch.randperm(batch_size, generator=member.generator, device=self.device)
                                         for member in self.members])
             shuffled = [tensor[rows, permutations] for tensor in samples]
             for minibatch in range(batch_size // minibatch_size):
@@ -450,11 +450,12 @@ def make_member(args: ppo_clip.Args, run_dir: Path, resume: bool, device: torch.
         if saved != runs.saved_settings(args):
             raise runs.UsageError(f"--resume: {run_dir} holds a run with other settings than this member's")
     torch.manual_seed(args.seed)
-    generator = torch.Generator().manual_seed(args.seed)
+    generator = torch.Generator(device).manual_seed(args.seed)  # on the device that draws the samples
     run = runs.Run(args, run_dir, checkpoint, generator)
     vec_env = envs.make_vec_env(args, args.num_envs, "sync", run.sub_envs)
     agent = ppo_clip.make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, device)
-    generator.set_state(torch.get_rng_state())  # the member's stream goes on from where its single run's would
+    if device.type == "cpu":  # the member's stream goes on from where its single run's would
+        generator.set_state(torch.get_rng_state())
     return Member(args, run_dir, run, agent, ppo_clip.make_optimizer(agent, args),
                   schedules.make_clip_schedule(args), generator, vec_env)
 
