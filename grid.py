@@ -70,8 +70,9 @@ def usage() -> str:
                          run as the study's Stable-Baselines3 (< 1.4.0) did: a time limit ends an episode like a
                          termination (no bootstrap from V(final observation)); the runs go to
                          OUT/ENV__SCHEDULE__SEED__no-truncation-bootstrap
-  --compile              pass --compile to every run: torch.compile the loss, ~15-25% faster updates for the MLP
-                         tasks after 20-60 s of compilation per run (worth it for the 1e6 and 2e6 step budgets)
+  --compile              pass --compile to every run: torch.compile the loss, for faster gradient steps on the MLP
+                         tasks after a compilation per run (worth it for the 1e6 and 2e6 step budgets:
+                         benchmarks/README.md)
   --runs-per-process N   train up to N runs of a task that have not started in one process (population.py): each
                          is the run it would be alone, for a fraction of the core-hours; 1 (the default): one
                          process per run. Interrupted runs resume as they were made; --compile is for the
@@ -193,13 +194,15 @@ def check(given: dict) -> Grid:
 
 
 @dataclasses.dataclass(frozen=True)
-class Run:
+class PlannedRun:
+    """A run of the grid: where it goes, its budget, and the ppo_clip.py command that makes it alone."""
+
     run_dir: Path
     budget: int  # total timesteps
     command: list[str]  # ppo_clip.py's, before start_flags
 
 
-def grid_runs(grid: Grid) -> list[Run]:
+def grid_runs(grid: Grid) -> list[PlannedRun]:
     """Every run of the grid, task by task, then strategy, then seed."""
     made = []
     for env_id in grid.env_ids:
@@ -215,7 +218,7 @@ def grid_runs(grid: Grid) -> list[Run]:
                     command.append("--compile")
                 if grid.no_bootstrap:
                     command.append("--no-truncation-bootstrap")
-                made.append(Run(grid.out / name, budget, command))
+                made.append(PlannedRun(grid.out / name, budget, command))
     return made
 
 
@@ -237,7 +240,7 @@ def saved_budget(run_dir: Path) -> int | None:
     return config.get("total_timesteps") if isinstance(config, dict) else None
 
 
-def problem(run: Run, found: str) -> str | None:
+def problem(run: PlannedRun, found: str) -> str | None:
     """Why the grid cannot make `run` as it stands (its status is `found`), or None."""
     if found == "started" and (run.run_dir / "checkpoint.pt").exists():
         return f"{run.run_dir}: its checkpoint is unreadable; move the directory away to start the run over"
@@ -286,7 +289,7 @@ def interrupted_population(run_dir: Path) -> list[str]:
     return state.get("sessions", [{}])[-1].get("population_members", [])
 
 
-def pack(grid: Grid, pending: list[Run], found: dict[Path, str]) -> list[Task]:
+def pack(grid: Grid, pending: list[PlannedRun], found: dict[Path, str]) -> list[Task]:
     """The processes that make the pending runs. With --runs-per-process N, runs of a task that have not started go
     into populations of up to N; an interrupted population resumes as one where all its members are interrupted
     at one step (else, as every other run that has started, its members resume alone)."""
@@ -320,11 +323,11 @@ def pack(grid: Grid, pending: list[Run], found: dict[Path, str]) -> list[Task]:
     return tasks
 
 
-def run_env(run: Run) -> str:
+def run_env(run: PlannedRun) -> str:
     return run.command[run.command.index("--env-id") + 1]
 
 
-def run_member(run: Run) -> tuple[str, int]:
+def run_member(run: PlannedRun) -> tuple[str, int]:
     command = run.command
     return command[command.index("--clip-schedule") + 1], int(command[command.index("--seed") + 1])
 

@@ -141,7 +141,7 @@ LOG_SQRT_2PI = 0.5 * np.log(2 * np.pi)
 
 class Categorical:
     """π(·|s) = softmax(logits). Not torch.distributions.Categorical: the same values from one log-softmax, without
-    its validation and lazy properties: 2.5× faster per training step, 3.4× per rollout step (benchmarks/README.md)."""
+    its validation and lazy properties, which cost more than the arithmetic at these sizes (benchmarks/README.md)."""
 
     def __init__(self, logits: torch.Tensor):
         self.log_probs = torch.log_softmax(logits, dim=-1)
@@ -166,7 +166,7 @@ class DiagGaussian:
         log π(a|s) = Σ_j −(a_j − μ_j)² / (2σ_j²) − log σ_j − log √(2π)        H = Σ_j ½ + log √(2π) + log σ_j
 
     written out from log σ. Not Independent(Normal(μ, σ), 1): the same values without its validation and
-    wrapping: 1.6× faster per training step, 2.2× per rollout step (benchmarks/README.md; tests compare values).
+    wrapping, which cost more than the arithmetic at these sizes (benchmarks/README.md; tests compare values).
     """
 
     def __init__(self, mean: torch.Tensor, log_std: torch.Tensor, noise=None):

@@ -90,7 +90,7 @@ class ReportError(Exception):
 
 
 @dataclass
-class Run:
+class FinishedRun:
     env_id: str
     schedule: str
     seed: int
@@ -117,7 +117,7 @@ class Run:
 # ---- Reading runs and references -------------------------------------------------------------------------------------
 
 
-def load_runs(runs_dir: Path) -> tuple[list[Run], list[str]]:
+def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
     """The finished runs under `runs_dir`, and a line for each run that is incomplete or missing."""
     runs, keys, problems = [], {}, []
     for config_path in sorted(runs_dir.rglob("config.json")):
@@ -140,9 +140,9 @@ def load_runs(runs_dir: Path) -> tuple[list[Run], list[str]]:
         clip_steps, clip_ranges = read_columns(run_dir / "updates.csv", "global_step", "clip_range")
         summary_path = run_dir / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-        runs.append(Run(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir, key[3],
-                        summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
-                        config.get("clip_init", Run.clip_init), summary.get("sessions")))
+        runs.append(FinishedRun(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir,
+                                key[3], summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
+                                config.get("clip_init", FinishedRun.clip_init), summary.get("sessions")))
     for variant in {key[3] for key in keys}:
         variant_keys = {key for key in keys if key[3] == variant}
         envs, schedules, seeds = ({key[i] for key in variant_keys} for i in range(3))
@@ -214,7 +214,7 @@ def ordered_tasks(env_ids) -> list[str]:
 # ---- Statistics ------------------------------------------------------------------------------------------------------
 
 
-def per_cell(runs: list[Run], metric: str) -> dict[tuple[str, str], np.ndarray]:
+def per_cell(runs: list[FinishedRun], metric: str) -> dict[tuple[str, str], np.ndarray]:
     """(task, strategy) → the metric of each seed, in seed order."""
     cells = {}
     for run in sorted(runs, key=lambda run: run.seed):
@@ -299,7 +299,7 @@ def tally(values: list[str]) -> str:
     return counts[0][0] if len(counts) == 1 else "; ".join(f"{value} ({count})" for value, count in counts)
 
 
-def how_made(run: Run) -> tuple[str, str]:
+def how_made(run: FinishedRun) -> tuple[str, str]:
     """The CPUs a run trained on, and whether its loss was compiled (yes, no, mixed), from summary.json's sessions."""
     sessions = run.sessions or [{}]
     flags = {session.get("compile") for session in sessions}
@@ -314,7 +314,7 @@ def how_made(run: Run) -> tuple[str, str]:
 class Variant:
     """One time-limit variant's runs, and what every table function reads of them."""
 
-    runs: list[Run]
+    runs: list[FinishedRun]
     envs: list[str]  # its tasks, in the study's order
     schedules: list[str]  # its strategies, in the registry's order
     out: Path
@@ -439,7 +439,7 @@ def reward_threshold(env_id: str) -> float | None:
         return None
 
 
-def reached_at(run: Run, threshold: float) -> int | None:
+def reached_at(run: FinishedRun, threshold: float) -> int | None:
     """The global step of the first episode that brings the mean of the last 100 episodes to `threshold`."""
     if len(run.returns) < LAST_EPISODES:
         return None
@@ -521,7 +521,7 @@ def improvement_tables(variant: Variant) -> list[str]:
     return sections
 
 
-def comparison_table(runs: list[Run], against: list[Run], out: Path, names: tuple[str, str]) -> str:
+def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: Path, names: tuple[str, str]) -> str:
     """Metric II of each cell of `runs` beside the same cell (task, strategy, variant and seeds) of `against`, runs
     made another way (a population against one process per run): each side's mean ± std, Welch's p-value, ≈ where
     p ≥ 0.01 (both without spread: where equal), and the probability that a run of `runs` has the higher Metric II,
@@ -592,7 +592,7 @@ def save_figure(figure, path: Path) -> Path:
     return path
 
 
-def curve(run: Run, grid: np.ndarray, smooth: int) -> np.ndarray:
+def curve(run: FinishedRun, grid: np.ndarray, smooth: int) -> np.ndarray:
     """At each grid step: the mean return of the last `smooth` episodes finished by then (NaN before the first)."""
     finished = np.searchsorted(run.steps, grid, side="right")
     cumulative = np.concatenate([[0.0], np.cumsum(run.returns)])
@@ -619,7 +619,8 @@ def strategy_colors() -> dict[str, str]:
     return dict(zip(SCHEDULES, itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])))
 
 
-def learning_curves(runs: list[Run], group: str, schedules: list[str], path: Path, smooth: int, title: str) -> Path:
+def learning_curves(runs: list[FinishedRun], group: str, schedules: list[str], path: Path, smooth: int,
+                    title: str) -> Path:
     envs = TASK_GROUPS[group]
     figure, (axes,) = plt.subplots(1, len(envs), figsize=(5 * len(envs), 4.2), squeeze=False)
     colors = strategy_colors()
@@ -658,7 +659,7 @@ def follows_the_run(schedule: str) -> bool:
     return schedule in SCHEDULES and SCHEDULES[schedule].observe is not ClipSchedule.observe
 
 
-def schedule_figure(path: Path, runs: list[Run], title: str) -> Path:
+def schedule_figure(path: Path, runs: list[FinishedRun], title: str) -> Path:
     """ε against t/T, one panel per ε0 of the runs: every registered strategy with its default parameters, and for a
     strategy whose ε follows the run, the ε that its runs used, per task (mean over seeds, a band ± std)."""
     from ppo_clip import Args  # the strategies' default parameters
@@ -691,7 +692,7 @@ def schedule_figure(path: Path, runs: list[Run], title: str) -> Path:
     return save_figure(figure, path)
 
 
-def used_clip_ranges(runs: list[Run], fractions: np.ndarray) -> dict[tuple[str, str], np.ndarray]:
+def used_clip_ranges(runs: list[FinishedRun], fractions: np.ndarray) -> dict[tuple[str, str], np.ndarray]:
     """Per (strategy, task) of a strategy whose ε follows the run, the ε that each run used (updates.csv) at the
     progress values t/T in `fractions`: an array (seeds, fractions), interpolated between updates and held before
     the first."""

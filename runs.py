@@ -102,9 +102,9 @@ class RunOptions:
     torch_threads: int = setting(RUNNING_GROUP, 1, "torch CPU threads", low=1)
     vector_env: typing.Literal["sync", "async"] = setting(RUNNING_GROUP, "sync", "step the envs in this process or one "
                                                    "process each")
-    compile: bool = setting(RUNNING_GROUP, False, "torch.compile the minibatch loss and its backward pass: about "
-                            "15-25% faster gradient steps for the MLP tasks on a CPU, after 20-60 s of compilation",
-                            action="store_true")
+    compile: bool = setting(RUNNING_GROUP, False, "torch.compile the minibatch loss and its backward pass: faster "
+                            "gradient steps for the MLP tasks, after a compilation that pays off on long runs "
+                            "(benchmarks/README.md)", action="store_true")
     progress: bool | None = setting(RUNNING_GROUP, None, "show a progress bar (default: when stderr is a terminal)")
 
     def __post_init__(self):

@@ -150,8 +150,8 @@ def test_every_figure_is_written(tmp_path, figures):
 
 
 def test_learning_curve_points():
-    run = report.Run("CartPole-v1", "constant", 1, 100, np.array([10, 20, 30, 40]), np.array([1.0, 2.0, 3.0, 5.0]),
-                     None)
+    run = report.FinishedRun("CartPole-v1", "constant", 1, 100, np.array([10, 20, 30, 40]),
+                             np.array([1.0, 2.0, 3.0, 5.0]), None)
     values = report.curve(run, np.array([0, 10, 25, 40, 100]), smooth=2)
     assert np.isnan(values[0])
     assert values[1:].tolist() == [1.0, 1.5, 4.0, 4.0]
@@ -166,7 +166,8 @@ def test_metric_two_is_exactly_the_last_100_episodes(report_dir):
     _, out = report_dir
     rows = {row[0]: row[1:] for row in read_csv(out / "metric_II.csv")}
     assert rows["CartPole-v1"][0] == "100.0 ± 1.6"  # the last 10 alone would give 104.5
-    run = report.Run("CartPole-v1", "constant", 1, 100, np.arange(150), np.array(synthetic_returns(100.0, 0.0)), None)
+    run = report.FinishedRun("CartPole-v1", "constant", 1, 100, np.arange(150),
+                             np.array(synthetic_returns(100.0, 0.0)), None)
     assert run.metric_two == pytest.approx(100.0) and np.mean(run.returns[-10:]) == pytest.approx(104.5)
 
 
@@ -453,7 +454,7 @@ def test_a_window_whose_mean_is_exactly_the_threshold_reaches_it(tmp_path):
         returns[-1] += -10_000 - returns.sum()
         if np.convolve(returns, np.ones(100) / 100, mode="valid")[0] < -100:
             break
-    run = report.Run("Acrobot-v1", "linear", 4, 10_000, np.arange(1, 101) * 10, returns, tmp_path)
+    run = report.FinishedRun("Acrobot-v1", "linear", 4, 10_000, np.arange(1, 101) * 10, returns, tmp_path)
     assert report.reached_at(run, -100.0) == 1000  # the 100th episode's step
 
 
