@@ -481,12 +481,15 @@ def make_env(env_id: str, time_feature: bool = False, pixels: bool = False, max_
 
 
 def make_vec_env(args, num_envs: int, vector_env: str = "sync", sub_envs: list[gym.Env] | None = None,
-                 video_dir: Path | None = None, video_episodes: int = 0):
-    """The vector env of a run's settings (args.env_id, time_feature, pixels, max_episode_steps, normalize, gamma).
+                 video_dir: Path | None = None, video_episodes: int = 0, backend: str | None = None):
+    """The vector env of a run's settings (args.env_id, env_backend, time_feature, pixels, max_episode_steps,
+    normalize, gamma); `backend` instead of args.env_backend where given (evaluation is gymnasium's).
 
     `sub_envs` (a checkpoint's envs, from `load_env_state()`) continue their episodes on resume.
     """
-    if sub_envs is not None:
+    if (backend or args.env_backend) == "envpool":
+        vec_env = EnvPoolVectorEnv(args.env_id, num_envs, args.max_episode_steps, args.time_feature)
+    elif sub_envs is not None:
         vec_env = SyncVectorEnv([lambda env=env: env for env in sub_envs], autoreset_mode=AutoresetMode.SAME_STEP)
     else:
         vector_cls = SyncVectorEnv if vector_env == "sync" else AsyncVectorEnv
@@ -494,6 +497,91 @@ def make_vec_env(args, num_envs: int, vector_env: str = "sync", sub_envs: list[g
                             video_episodes) for _ in range(num_envs)]
         vec_env = vector_cls(env_fns, autoreset_mode=AutoresetMode.SAME_STEP)
     return VecNormalize(vec_env, args.gamma) if args.normalize else vec_env
+
+
+# The tasks that --env-backend envpool runs: those whose EnvPool env was checked step by step against gymnasium's
+# (tests/test_envpool.py). LunarLanderContinuous, BipedalWalker and CarRacing have EnvPool envs too, but Box2D's
+# state cannot be set, so they would need a learning check first.
+ENVPOOL_TASKS = ("CartPole-v1", "Pendulum-v1", "Acrobot-v1", "Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+
+
+def check_backend(args) -> None:
+    """ValueError naming --env-backend for a task that EnvPool does not run here, or without the package."""
+    if args.env_backend != "envpool":
+        return
+    if args.env_id not in ENVPOOL_TASKS or args.pixels:
+        raise ValueError(f"--env-backend envpool runs {', '.join(ENVPOOL_TASKS)}, not {args.env_id}; use "
+                         "--env-backend gymnasium")
+    try:
+        import envpool  # noqa: F401
+    except ImportError as error:
+        raise MissingPackage(f"--env-backend envpool needs the envpool package, which does not import "
+                             f"({first_line(error)}): pip install -r requirements.txt") from None
+
+
+class EnvPoolVectorEnv(gym.vector.VectorEnv):
+    """EnvPool's C++ vector env with the contract of make_env's envs in a SAME_STEP SyncVectorEnv: an env whose
+    episode ends is reset within the same step, its last observation in infos["final_obs"] (to bootstrap a
+    truncation from) and its raw return and length in infos["final_info"]["episode"] (as RecordEpisodeStatistics
+    puts them), terminations and truncations apart, and the time feature 1 − k/K appended where asked.
+
+    EnvPool resets an ended env at the next step() by itself (a step whose action is ignored and whose reward is 0);
+    resetting it at once, by its id, cancels that. EnvPool seeds env i with seed + i when the pool is made, as
+    gymnasium's reset(seed=seed) seeds sub-env i, so a reset with a seed makes the pool anew. Its state cannot be
+    saved: a resumed run starts new episodes."""
+
+    def __init__(self, env_id: str, num_envs: int, max_episode_steps: int | None = None, time_feature: bool = False):
+        import envpool
+
+        limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
+        self.make = lambda seed: envpool.make_gymnasium(env_id, num_envs=num_envs, seed=seed, **limit)
+        self.pool, self.num_envs, self.time_feature = self.make(0), num_envs, time_feature
+        self.max_steps = self.pool.spec.config.max_episode_steps
+        space = self.pool.observation_space
+        if time_feature:  # as TimeFeature's
+            space = gym.spaces.Box(np.append(space.low, 0.0).astype(np.float32),
+                                   np.append(space.high, 1.0).astype(np.float32), dtype=np.float32)
+        self.single_observation_space, self.single_action_space = space, self.pool.action_space
+        self.observation_space = gym.vector.utils.batch_space(space, num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
+        self.metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+        self.returns, self.lengths = np.zeros(num_envs), np.zeros(num_envs, np.int64)
+
+    def observations(self, obs: np.ndarray, elapsed: np.ndarray) -> np.ndarray:
+        if not self.time_feature:
+            return obs
+        return np.column_stack([obs, 1.0 - elapsed / self.max_steps]).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options=None):
+        if seed is not None:
+            self.pool.close()
+            self.pool = self.make(seed)
+        obs, info = self.pool.reset()
+        self.returns[:], self.lengths[:] = 0.0, 0
+        return self.observations(obs, info["elapsed_step"]), {}
+
+    def step(self, actions):
+        obs, rewards, terminations, truncations, info = self.pool.step(np.asarray(actions))
+        rewards = rewards.astype(np.float64)  # as gymnasium's vector envs return them
+        self.returns += rewards
+        self.lengths += 1
+        obs, infos = self.observations(obs, info["elapsed_step"]), {}
+        ended = terminations | truncations
+        if ended.any():
+            ids = np.flatnonzero(ended)
+            final_obs = np.empty(self.num_envs, dtype=object)
+            final_obs[ids] = list(obs[ids])
+            episode = {"r": self.returns.copy(), "l": self.lengths.copy()}
+            infos = {"final_obs": final_obs, "_final_obs": ended, "final_info": {"episode": episode,
+                                                                                  "_episode": ended}}
+            reset_obs, reset_info = self.pool.reset(ids)
+            obs = obs.copy()
+            obs[ids] = self.observations(reset_obs, reset_info["elapsed_step"])
+            self.returns[ids], self.lengths[ids] = 0.0, 0
+        return obs, rewards, terminations, truncations, infos
+
+    def close_extras(self, **kwargs):
+        self.pool.close()
 
 
 def base_vector_env(vec_env):

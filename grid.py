@@ -40,7 +40,7 @@ HERE = Path(__file__).absolute().parent  # not resolved: the commands name the d
 SWITCHES = {"-h": "help", "--help": "help", "--dry-run": "dry_run", "--compile": "compile",
             "--no-truncation-bootstrap": "no_bootstrap", "--wait": "wait"}
 VALUE_FLAGS = ("--envs", "--schedules", "--seeds", "--jobs", "--launcher", "--timesteps-scale", "--out", "--python",
-               "--runs-per-process", "--partition", "--time", "--account", "--sbatch-args")
+               "--runs-per-process", "--env-backend", "--partition", "--time", "--account", "--sbatch-args")
 SBATCH_FLAGS = ("--partition", "--time", "--account")  # passed on to sbatch as FLAG=VALUE
 NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
 
@@ -73,6 +73,9 @@ def usage() -> str:
   --compile              pass --compile to every run: torch.compile the loss, for faster gradient steps on the MLP
                          tasks after a compilation per run (worth it for the 1e6 and 2e6 step budgets:
                          benchmarks/README.md)
+  --env-backend gymnasium|envpool
+                         the runs' envs (default: gymnasium); envpool: EnvPool's, for the tasks it runs
+                         ({", ".join(envs.ENVPOOL_TASKS)}), in OUT/ENV__SCHEDULE__SEED__envpool
   --runs-per-process N   train up to N runs of a task that have not started in one process (population.py): each
                          is the run it would be alone, for a fraction of the core-hours; 1 (the default): one
                          process per run. Interrupted runs resume as they were made; --compile is for the
@@ -103,6 +106,7 @@ class Grid:
     no_bootstrap: bool
     wait: bool
     runs_per_process: int = 1
+    env_backend: str = "gymnasium"
 
 
 def parse(argv: list[str]) -> dict:
@@ -163,10 +167,13 @@ def check(given: dict) -> Grid:
     no_repeats("--envs", env_ids)
     no_repeats("--schedules", strategies)
     no_repeats("--seeds", seeds, key=int)  # 1 and 01 are one run directory
+    env_backend = given.get("env_backend", "gymnasium")
+    if env_backend not in ("gymnasium", "envpool"):
+        raise UsageError(f"--env-backend: '{env_backend}'; allowed: gymnasium, envpool")
     for env_id, strategy in itertools.product(env_ids, strategies):  # as ppo_clip.py will check each run
         try:
-            runs.run_settings(Args, env_id, {"clip_schedule": strategy})
-        except ValueError as error:
+            runs.run_settings(Args, env_id, {"clip_schedule": strategy, "env_backend": env_backend})
+        except (ValueError, envs.MissingPackage) as error:
             raise UsageError(f"--envs {env_id} with --schedules {strategy}: ppo_clip.py would refuse its runs, with "
                              f"the task's settings: {error}") from None
     jobs = given.get("jobs", str(cores()))
@@ -190,7 +197,7 @@ def check(given: dict) -> Grid:
     return Grid(env_ids=env_ids, schedules=strategies, seeds=[int(seed) for seed in seeds], out=out, scale=scale,
                 jobs=int(jobs), launcher=launcher, sbatch=given["sbatch"], dry_run=given.get("dry_run", False),
                 compile=given.get("compile", False), no_bootstrap=given.get("no_bootstrap", False),
-                wait=given.get("wait", False), runs_per_process=int(runs_per_process))
+                wait=given.get("wait", False), runs_per_process=int(runs_per_process), env_backend=env_backend)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,13 +216,15 @@ def grid_runs(grid: Grid) -> list[PlannedRun]:
         budget = max(1, round(envs.STUDY_SETTINGS[env_id]["total_timesteps"] * float(grid.scale)))
         for strategy in grid.schedules:
             for seed in grid.seeds:
-                name = runs.default_run_dir(env_id, strategy, seed, truncation_bootstrap=not grid.no_bootstrap).name
+                name = runs.default_run_dir(env_id, strategy, seed, runs.variant_suffix(
+                    {"truncation_bootstrap": not grid.no_bootstrap, "env_backend": grid.env_backend})).name
                 command = [sys.executable, str(HERE / "ppo_clip.py"), "--env-id", env_id, "--clip-schedule", strategy,
                            "--seed", str(seed), "--run-dir", str(grid.out / name)]
                 if grid.scale != "1":
                     command += ["--total-timesteps", str(budget)]
                 if grid.compile:
                     command.append("--compile")
+                command += backend_flags(grid)
                 if grid.no_bootstrap:
                     command.append("--no-truncation-bootstrap")
                 made.append(PlannedRun(grid.out / name, budget, command))
@@ -277,7 +286,11 @@ def population_command(grid: Grid, env_id: str, members: list[tuple[str, int]], 
                ",".join(f"{strategy}:{seed}" for strategy, seed in members), "--out", str(grid.out)]
     if grid.scale != "1":
         command += ["--total-timesteps", str(budget)]
-    return command + (["--no-truncation-bootstrap"] if grid.no_bootstrap else [])
+    return command + backend_flags(grid) + (["--no-truncation-bootstrap"] if grid.no_bootstrap else [])
+
+
+def backend_flags(grid: Grid) -> list[str]:
+    return ["--env-backend", grid.env_backend] if grid.env_backend != "gymnasium" else []
 
 
 def interrupted_population(run_dir: Path) -> list[str]:

@@ -395,7 +395,7 @@ def member_settings(argv: list[str]) -> tuple[argparse.Namespace, list[ppo_clip.
                                                                        "seed": seed}))
         settings.append(args)
         run_dirs.append(population.out / runs.default_run_dir(args.env_id, strategy, seed,
-                                                              args.truncation_bootstrap).name)
+                                                              runs.variant_suffix(runs.saved_settings(args))).name)
     check_members(settings)
     return options, settings, run_dirs
 

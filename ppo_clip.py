@@ -65,6 +65,9 @@ class Args(runs.RunOptions):
                                          "bootstrap: as a termination, as the study's SB3 (< 1.4.0) did, in run "
                                          f"directories ending in {runs.NO_BOOTSTRAP_SUFFIX}")
     seed: int = setting(TASK, 1, "seeds torch and the environments", low=0)
+    env_backend: Literal["gymnasium", "envpool"] = setting(TASK, "gymnasium", "envpool: EnvPool's C++ vector env "
+                                                           f"(envs.ENVPOOL_TASKS), in directories ending in "
+                                                           f"{runs.ENVPOOL_SUFFIX}")
 
     total_timesteps: int = setting(PPO, 1_000_000, "budget T in env steps, all envs", low=1)
     num_envs: int = setting(PPO, 8, "parallel environments", low=1)

@@ -6,8 +6,9 @@
         --readme results/README.md                            # results/report/ and the tables of results/README.md
 
 Reads every run directory under RUNS_DIR (config.json, episodes.csv, updates.csv, summary.json or checkpoint.pt)
-and writes, for each time-limit variant (bootstrapped, the default; --no-truncation-bootstrap, the study's handling,
-whose files end in __no-truncation-bootstrap), tables as NAME.md and NAME.csv, and figures:
+and writes, for each variant of the runs (the way they were made: bootstrapped on gymnasium's envs, the default;
+--no-truncation-bootstrap, the study's handling, whose files end in __no-truncation-bootstrap; --env-backend envpool,
+__envpool), tables as NAME.md and NAME.csv, and figures:
 
     metric_I, metric_II       Metric I (mean return of all training episodes) and II (of the last 100): task ×
                               strategy, mean ± std over seeds
@@ -68,16 +69,27 @@ from matplotlib.ticker import FuncFormatter  # noqa: E402
 from scipy import stats  # noqa: E402
 
 from envs import TASK_GROUPS, MissingPackage, gymnasium_id, register, study_tasks  # noqa: E402
-from runs import NO_BOOTSTRAP_SUFFIX, run_status  # noqa: E402
+from runs import ENVPOOL_SUFFIX, NO_BOOTSTRAP_SUFFIX, run_status, variant_suffix  # noqa: E402
 from schedules import SCHEDULES, ClipSchedule, make_clip_schedule  # noqa: E402
 
 LAST_EPISODES = 100  # Metric II
 BASELINE = "constant"
 METRICS = {"I": "metric_one", "II": "metric_two"}
 MIN_SEEDS = 3  # on our side, for a mark, a confidence interval or a probability of improvement
-# Variants of the runs, by config["truncation_bootstrap"]: (file-name suffix, title).
-VARIANTS = {True: ("", "time limits bootstrapped (the default)"),
-            False: (NO_BOOTSTRAP_SUFFIX, "time limits as terminations, as the study's Stable-Baselines3 ran")}
+# Variants of the runs (runs.variant_suffix, which their directories and these files end in): what each way of making
+# them says in a title, and in the headline's rows. The runs made the default way: "".
+VARIANT_TITLES = {NO_BOOTSTRAP_SUFFIX: ("time limits as terminations, as the study's Stable-Baselines3 ran",
+                                        "as the study ran"),
+                  ENVPOOL_SUFFIX: ("EnvPool's envs", "EnvPool")}
+DEFAULT_TITLE = "time limits bootstrapped (the default)"
+
+
+def variant_parts(variant: str) -> list[str]:
+    return [suffix for suffix in VARIANT_TITLES if suffix in variant]
+
+
+def variant_title(variant: str) -> str:
+    return "; ".join(VARIANT_TITLES[suffix][0] for suffix in variant_parts(variant)) or DEFAULT_TITLE
 IMPROVEMENT_RESAMPLES = 5000
 NOT_RECORDED = "not recorded"  # runs made before summary.json listed their sessions
 # The return a task counts as learnt at, where gymnasium registers none (else its spec's reward_threshold). Pendulum:
@@ -98,7 +110,7 @@ class FinishedRun:
     steps: np.ndarray  # global step at which each training episode ended
     returns: np.ndarray  # its raw return
     path: Path
-    truncation_bootstrap: bool = True
+    variant: str = ""  # runs.variant_suffix of its config: "" for a run made the default way
     train_seconds: float = float("nan")
     clip_steps: np.ndarray = field(default_factory=lambda: np.zeros(0))  # global step of each update
     clip_ranges: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the ε it used
@@ -123,10 +135,10 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
     for config_path in sorted(runs_dir.rglob("config.json")):
         run_dir = config_path.parent
         config = json.loads(config_path.read_text())
-        key = (config["env_id"], config["clip_schedule"], int(config["seed"]), config.get("truncation_bootstrap", True))
+        key = (config["env_id"], config["clip_schedule"], int(config["seed"]), variant_suffix(config))
         if key in keys:  # two runs for one cell's seed: the tables would average runs made differently
             raise ReportError(f"{keys[key]} and {run_dir} are the same run ({key[0]} {key[1]} seed {key[2]}"
-                              f"{VARIANTS[key[3]][0]}); keep runs made another way in a directory of their own")
+                              f"{key[3]}); keep runs made another way in a directory of their own")
         keys[key] = run_dir
         status = run_status(run_dir)
         if status != "finished":
@@ -143,11 +155,11 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
         runs.append(FinishedRun(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir,
                                 key[3], summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
                                 config.get("clip_init", FinishedRun.clip_init), summary.get("sessions")))
-    for variant in {key[3] for key in keys}:
+    for variant in sorted({key[3] for key in keys}):
         variant_keys = {key for key in keys if key[3] == variant}
         envs, schedules, seeds = ({key[i] for key in variant_keys} for i in range(3))
         for key in sorted(set(itertools.product(envs, schedules, seeds, [variant])) - variant_keys):
-            problems.append(f"missing: {key[0]} {key[1]} seed {key[2]}{VARIANTS[variant][0]}")
+            problems.append(f"missing: {key[0]} {key[1]} seed {key[2]}{variant}")
     return runs, problems
 
 
@@ -407,7 +419,7 @@ def headline_table(variants: list[Variant], out: Path) -> str:
             shared = variant.seed_note(counts.pop()) if len(counts) == 1 else ""
             cells = [beside(variant, "II", reference, env_id, s, ref_std=False, seed_note=not shared)[0]
                      for s in schedules]
-            labels = ([] if variant.suffix == "" else ["as the study ran"]) + ([shared] if shared else [])
+            labels = [VARIANT_TITLES[part][1] for part in variant_parts(variant.suffix)] + ([shared] if shared else [])
             rows.append([env_id + (f" ({', '.join(labels)})" if labels else ""), *cells])
     return write_markdown(out / "headline.md", ["task", *schedules], rows, f"Metric II, ours (mean ± std) · "
                           f"{reference.name.replace('_', ' ')} (mean), marked as in the full tables: time limits "
@@ -526,18 +538,18 @@ def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: P
     made another way (a population against one process per run): each side's mean ± std, Welch's p-value, ≈ where
     p ≥ 0.01 (both without spread: where equal), and the probability that a run of `runs` has the higher Metric II,
     per cell and over each task's cells (rliable, 95% stratified bootstrap CI)."""
-    keyed = {(run.env_id, run.schedule, run.seed, run.truncation_bootstrap): run for run in against}
+    keyed = {(run.env_id, run.schedule, run.seed, run.variant): run for run in against}
     cells = {}
     for run in sorted(runs, key=lambda run: run.seed):
-        other = keyed.get((run.env_id, run.schedule, run.seed, run.truncation_bootstrap))
+        other = keyed.get((run.env_id, run.schedule, run.seed, run.variant))
         if other is None:
             raise ReportError(f"--against has no run for {run.path}")
-        cells.setdefault((run.truncation_bootstrap, run.env_id, run.schedule), []).append(
+        cells.setdefault((run.variant, run.env_id, run.schedule), []).append(
             (run.metric_two, other.metric_two))
     header = ["task", "strategy", "seeds", names[0], names[1], "Welch p", "agrees", f"P({names[0]} > {names[1]})"]
     rows, by_task, tasks = [], {}, ordered_tasks({env_id for _, env_id, _ in cells})
-    for (bootstrap, env_id, schedule), pairs in sorted(cells.items(), key=lambda item: (
-            not item[0][0], tasks.index(item[0][1]), list(SCHEDULES).index(item[0][2]))):
+    for (variant, env_id, schedule), pairs in sorted(cells.items(), key=lambda item: (
+            item[0][0], tasks.index(item[0][1]), list(SCHEDULES).index(item[0][2]))):
         ours, theirs = (np.array(side) for side in zip(*pairs, strict=True))
         if np.ptp(ours) == np.ptp(theirs) == 0:
             p_value = 1.0 if ours[0] == theirs[0] else 0.0
@@ -545,7 +557,7 @@ def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: P
             with warnings.catch_warnings():  # scipy's notice when the values are all but equal: the p-value stands
                 warnings.simplefilter("ignore", RuntimeWarning)
                 p_value = float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue)
-        task = env_id + VARIANTS[bootstrap][0]
+        task = env_id + variant
         by_task.setdefault(task, []).append((ours, theirs))
         rows.append([task, schedule, str(len(ours)), "{:.1f} ± {:.1f}".format(*mean_std(ours)),
                      "{:.1f} ± {:.1f}".format(*mean_std(theirs)), f"{p_value:.3f}", "≈" if p_value >= 0.01 else "✗",
@@ -802,10 +814,8 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
 
     sections, variants = [], []
-    for flag, (suffix, title) in VARIANTS.items():
-        variant_runs = [run for run in runs if run.truncation_bootstrap == flag]
-        if not variant_runs:
-            continue
+    for suffix in sorted({run.variant for run in runs}):  # the default way first
+        variant_runs, title = [run for run in runs if run.variant == suffix], variant_title(suffix)
         variants.append(variant := Variant(variant_runs, ordered_tasks({run.env_id for run in variant_runs}),
                                            ordered({run.schedule for run in variant_runs}, SCHEDULES), out, suffix,
                                            title, references))

@@ -39,9 +39,13 @@ import schedules
 
 CHECKPOINT_FORMAT = "ppo_clip/1"
 NO_BOOTSTRAP_SUFFIX = "__no-truncation-bootstrap"  # run directories of --no-truncation-bootstrap runs
+ENVPOOL_SUFFIX = "__envpool"  # run directories of --env-backend envpool runs
+# The ways of making a run that its key keeps apart, so that runs made differently never share a directory name or a
+# table cell: each setting's value for the runs made the default way, and the suffix of the others' directories.
+VARIANT_SETTINGS = {"truncation_bootstrap": (True, NO_BOOTSTRAP_SUFFIX), "env_backend": ("gymnasium", ENVPOOL_SUFFIX)}
 # Settings added after the first checkpoints were written, with the behaviour those runs had: a resumed old run
 # keeps computing what it computed.
-LEGACY_SETTINGS = {"clip_feed": "last-epoch", "truncation_bootstrap": True}
+LEGACY_SETTINGS = {"clip_feed": "last-epoch", "truncation_bootstrap": True, "env_backend": "gymnasium"}
 RUN_FILES = ("checkpoint.pt", "config.json", "episodes.csv", "updates.csv", "summary.json", "eval.json", "videos")
 EPISODE_COLUMNS = ("global_step", "return", "length")
 # One row per update, after its global step: each column's TensorBoard scalar, its ε and learning rate, then the
@@ -235,6 +239,7 @@ def run_settings(args_class, env_id: str, given: dict):
     over the field defaults, with the values that its strategy resolved from them (for config.json). ValueError naming
     the flags: a setting out of range, or settings that make_clip_schedule refuses. grid.py checks its runs here."""
     args = args_class(**{**envs.task_settings(env_id), **given, "env_id": env_id})
+    envs.check_backend(args)
     schedule = schedules.make_clip_schedule(args)
     args.clip_end = getattr(schedule, "clip_end", args.clip_end)
     args.clip_lower = getattr(schedule, "lower", args.clip_lower)
@@ -368,10 +373,16 @@ def saved_config(state: dict, source: str) -> dict:
     return config
 
 
-def default_run_dir(env_id: str, schedule: str, seed: int, truncation_bootstrap: bool | None = None) -> Path:
-    """runs/ENV__SCHEDULE__SEED, and NO_BOOTSTRAP_SUFFIX for the study's time-limit handling."""
-    suffix = NO_BOOTSTRAP_SUFFIX if truncation_bootstrap is False else ""
-    return Path("runs") / f"{envs.gymnasium_id(env_id)}__{schedule}__{seed}{suffix}"
+def variant_suffix(settings: dict) -> str:
+    """'' for a run made the default way, else the suffixes of the ways it was made otherwise (VARIANT_SETTINGS), from
+    its settings (a config.json, or flags: a setting that is missing or None is the default)."""
+    return "".join(suffix for key, (default, suffix) in VARIANT_SETTINGS.items()
+                   if settings.get(key) not in (None, default))
+
+
+def default_run_dir(env_id: str, schedule: str, seed: int, variant: str = "") -> Path:
+    """runs/ENV__SCHEDULE__SEED, then the run's variant_suffix."""
+    return Path("runs") / f"{envs.gymnasium_id(env_id)}__{schedule}__{seed}{variant}"
 
 
 def run_files(run_dir: Path) -> list[str]:
@@ -512,6 +523,8 @@ class Run:
         earlier_sessions = [] if checkpoint is None else checkpoint.get(  # older checkpoints: one, not recorded
             "sessions", [{"from_step": 0, "to_step": self.global_step, "recorded": False}])
         self.sessions = [*earlier_sessions, session_record(args, device, self.global_step)]
+        if checkpoint is not None and self.sub_envs is None:  # Box2D, PyBullet, EnvPool: the episodes began anew
+            self.sessions[-1]["new_episodes"] = True
         return self
 
     def __enter__(self):
@@ -620,8 +633,9 @@ def evaluate(state: dict, args_class, make_agent, episodes: int, device: torch.d
     apart from the training envs (seed + 1,000,000). With `video_dir`, each episode is recorded there as an MP4.
     `make_agent(args, observation_space, action_space, device)` builds the network that the weights go into.
     """
-    args = args_class(**state["config"])
-    vec_env = envs.make_vec_env(args, 1, video_dir=video_dir, video_episodes=episodes)
+    args = args_class(**{**LEGACY_SETTINGS, **state["config"]})
+    # gymnasium's env whatever the run trained on: the same task, policy and normalisation (and videos render)
+    vec_env = envs.make_vec_env(args, 1, video_dir=video_dir, video_episodes=episodes, backend="gymnasium")
     if args.normalize:
         vec_env.load_statistics(state["normalization"])
         vec_env.training = False
@@ -688,7 +702,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
             run_dir = options.run_dir or default_run_dir(options.env_id or args_class.env_id,
                                                          options.clip_schedule or args_class.clip_schedule,
                                                          args_class.seed if options.seed is None else options.seed,
-                                                         options.truncation_bootstrap)
+                                                         variant_suffix(vars(options)))
             checkpoint = load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
             saved = saved_config(checkpoint, f"--resume: checkpoint {run_dir / 'checkpoint.pt'}")
             config = checkpoint["config"] = {**LEGACY_SETTINGS, **saved}
@@ -712,7 +726,7 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
         else:
             args = resolve_args(args_class, options)
             run_dir = options.run_dir or default_run_dir(args.env_id, args.clip_schedule, args.seed,
-                                                         args.truncation_bootstrap)
+                                                         variant_suffix(saved_settings(args)))
             prepare_run_dir(run_dir, options.overwrite)
             (run_dir / "config.json").write_text(config_json(args))
         run = Run(args, run_dir, checkpoint)  # a resumed run's envs, restored (and checked) before anything runs

@@ -471,3 +471,16 @@ def test_best_counts_leave_out_tasks_where_a_strategy_has_not_run(tmp_path):
     assert counts == {"constant": ["2", "2"], "zshape": ["1", "1"]}
     assert "of the 2 where every strategy ran (a tie counts for each tied strategy)" in (
         out / "best_counts.md").read_text()
+
+
+def test_envpool_runs_are_a_variant_of_their_own(tmp_path):
+    for seed in (1, 2, 3):
+        make_run(tmp_path / "runs", "Pendulum-v1", "constant", seed, [-150.0] * 100, summary=True)
+        run_dir = make_run(tmp_path / "runs" / "envpool", "Pendulum-v1", "constant", seed, [-170.0] * 100,
+                           summary=True, config={"env_backend": "envpool"})
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    assert read_csv(out / "metric_II.csv")[1][1] == "-150.0 ± 0.0"
+    assert read_csv(out / "metric_II__envpool.csv")[1][1] == "-170.0 ± 0.0"
+    assert "EnvPool's envs" in (out / "metric_II__envpool.md").read_text()
+    assert run_dir.name == "Pendulum-v1__constant__3"  # the key is the config's, whatever the directory's name
