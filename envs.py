@@ -113,6 +113,18 @@ STUDY_SETTINGS = {
     },
 }
 
+# Other named settings of some tasks (--settings NAME), each a variant of the runs: a run made with them is never
+# pooled with, or skipped for, a run of the task's own settings. cleanrl: the PPO paper's MuJoCo settings, as
+# CleanRL's ppo_continuous_action.py runs them (vwxyzjn/cleanrl; its 2,382.9 ± 271.7 on Hopper-v4 over 3 seeds),
+# the same for the three robots. CleanRL also clips the value loss; this PPO does not.
+_CLEANRL_MUJOCO = {
+    "total_timesteps": 1_000_000, "num_envs": 1, "num_steps": 2048, "minibatch_size": 64, "update_epochs": 10,
+    "learning_rate": 3e-4, "lr_schedule": "linear", "gamma": 0.99, "gae_lambda": 0.95, "clip_init": 0.2,
+    "ent_coef": 0.0, "vf_coef": 0.5, "max_grad_norm": 0.5, "net_arch": [64, 64], "activation": "tanh",
+    "ortho_init": True, "log_std_init": 0.0, "normalize": True,
+}
+NAMED_SETTINGS = {"cleanrl": {env_id: _CLEANRL_MUJOCO for env_id in ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")}}
+
 # The tasks by family, in the order of the study's tables and figures (report.py's 3-panel figures, one per group).
 TASK_GROUPS = {
     "classic": ("CartPole-v1", "Pendulum-v1", "Acrobot-v1"),
@@ -211,9 +223,15 @@ def saved_env_id(env_id, source: str) -> str:
                      f"(the study's tasks are {', '.join(STUDY_SETTINGS)}); refused, nothing imported")
 
 
-def task_settings(env_id: str) -> dict:
-    """The study's settings for a task (none for a task outside the study), a copy that a run may change."""
-    return copy.deepcopy(STUDY_SETTINGS.get(env_id, {}))
+def task_settings(env_id: str, settings: str = "study") -> dict:
+    """A task's settings, a copy that a run may change: the study's (none for a task outside it), or those that
+    NAMED_SETTINGS names (ValueError naming --settings for a task they do not cover)."""
+    if settings == "study":
+        return copy.deepcopy(STUDY_SETTINGS.get(env_id, {}))
+    if env_id not in NAMED_SETTINGS[settings]:
+        raise ValueError(f"--settings {settings} has settings for {', '.join(NAMED_SETTINGS[settings])}, not "
+                         f"{env_id}; use --settings study")
+    return copy.deepcopy(NAMED_SETTINGS[settings][env_id])
 
 
 # The settings that ppo_clip.py --help shows as the columns of its table of the tasks, and their headers.
@@ -248,6 +266,12 @@ def settings_help(defaults: dict) -> str:
                 line = "    "
             line += " " + text
         lines += [line] if flags else []
+    for name, tasks in NAMED_SETTINGS.items():
+        lines += ["", f"--settings {name}, for {', '.join(tasks)}: the flags that give them (the defaults hold for "
+                  "the rest):"]
+        for env_id, settings in tasks.items():
+            lines.append(f"  {env_id}: " + " ".join(flag(key, value) for key, value in settings.items()
+                                                    if value != defaults[key]))
     return "\n".join(lines)
 
 

@@ -40,7 +40,8 @@ HERE = Path(__file__).absolute().parent  # not resolved: the commands name the d
 SWITCHES = {"-h": "help", "--help": "help", "--dry-run": "dry_run", "--compile": "compile",
             "--no-truncation-bootstrap": "no_bootstrap", "--wait": "wait"}
 VALUE_FLAGS = ("--envs", "--schedules", "--seeds", "--jobs", "--launcher", "--timesteps-scale", "--out", "--python",
-               "--runs-per-process", "--env-backend", "--partition", "--time", "--account", "--sbatch-args")
+               "--runs-per-process", "--env-backend", "--settings", "--partition", "--time", "--account",
+               "--sbatch-args")
 SBATCH_FLAGS = ("--partition", "--time", "--account")  # passed on to sbatch as FLAG=VALUE
 NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
 
@@ -76,6 +77,8 @@ def usage() -> str:
   --env-backend gymnasium|envpool
                          the runs' envs (default: gymnasium); envpool: EnvPool's, for the tasks it runs
                          ({", ".join(envs.ENVPOOL_TASKS)}), in OUT/ENV__SCHEDULE__SEED__envpool
+  --settings NAME        the tasks' settings: study (the default) or {", ".join(envs.NAMED_SETTINGS)}, for the tasks
+                         they cover (python ppo_clip.py --help lists them), in OUT/ENV__SCHEDULE__SEED__NAME
   --runs-per-process N   train up to N runs of a task that have not started in one process (population.py): each
                          is the run it would be alone, for a fraction of the core-hours; 1 (the default): one
                          process per run. Interrupted runs resume as they were made; --compile is for the
@@ -107,6 +110,7 @@ class Grid:
     wait: bool
     runs_per_process: int = 1
     env_backend: str = "gymnasium"
+    settings: str = "study"
 
 
 def parse(argv: list[str]) -> dict:
@@ -170,9 +174,13 @@ def check(given: dict) -> Grid:
     env_backend = given.get("env_backend", "gymnasium")
     if env_backend not in ("gymnasium", "envpool"):
         raise UsageError(f"--env-backend: '{env_backend}'; allowed: gymnasium, envpool")
+    named = given.get("settings", "study")
+    if named not in ("study", *envs.NAMED_SETTINGS):
+        raise UsageError(f"--settings: '{named}'; allowed: study, {', '.join(envs.NAMED_SETTINGS)}")
     for env_id, strategy in itertools.product(env_ids, strategies):  # as ppo_clip.py will check each run
         try:
-            runs.run_settings(Args, env_id, {"clip_schedule": strategy, "env_backend": env_backend})
+            runs.run_settings(Args, env_id, {"clip_schedule": strategy, "env_backend": env_backend,
+                                             "settings": named})
         except (ValueError, envs.MissingPackage) as error:
             raise UsageError(f"--envs {env_id} with --schedules {strategy}: ppo_clip.py would refuse its runs, with "
                              f"the task's settings: {error}") from None
@@ -197,7 +205,8 @@ def check(given: dict) -> Grid:
     return Grid(env_ids=env_ids, schedules=strategies, seeds=[int(seed) for seed in seeds], out=out, scale=scale,
                 jobs=int(jobs), launcher=launcher, sbatch=given["sbatch"], dry_run=given.get("dry_run", False),
                 compile=given.get("compile", False), no_bootstrap=given.get("no_bootstrap", False),
-                wait=given.get("wait", False), runs_per_process=int(runs_per_process), env_backend=env_backend)
+                wait=given.get("wait", False), runs_per_process=int(runs_per_process), env_backend=env_backend,
+                settings=named)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,18 +222,19 @@ def grid_runs(grid: Grid) -> list[PlannedRun]:
     """Every run of the grid, task by task, then strategy, then seed."""
     made = []
     for env_id in grid.env_ids:
-        budget = max(1, round(envs.STUDY_SETTINGS[env_id]["total_timesteps"] * float(grid.scale)))
+        budget = max(1, round(envs.task_settings(env_id, grid.settings)["total_timesteps"] * float(grid.scale)))
         for strategy in grid.schedules:
             for seed in grid.seeds:
                 name = runs.default_run_dir(env_id, strategy, seed, runs.variant_suffix(
-                    {"truncation_bootstrap": not grid.no_bootstrap, "env_backend": grid.env_backend})).name
+                    {"truncation_bootstrap": not grid.no_bootstrap, "env_backend": grid.env_backend,
+                     "settings": grid.settings})).name
                 command = [sys.executable, str(HERE / "ppo_clip.py"), "--env-id", env_id, "--clip-schedule", strategy,
                            "--seed", str(seed), "--run-dir", str(grid.out / name)]
                 if grid.scale != "1":
                     command += ["--total-timesteps", str(budget)]
                 if grid.compile:
                     command.append("--compile")
-                command += backend_flags(grid)
+                command += variant_flags(grid)
                 if grid.no_bootstrap:
                     command.append("--no-truncation-bootstrap")
                 made.append(PlannedRun(grid.out / name, budget, command))
@@ -286,11 +296,13 @@ def population_command(grid: Grid, env_id: str, members: list[tuple[str, int]], 
                ",".join(f"{strategy}:{seed}" for strategy, seed in members), "--out", str(grid.out)]
     if grid.scale != "1":
         command += ["--total-timesteps", str(budget)]
-    return command + backend_flags(grid) + (["--no-truncation-bootstrap"] if grid.no_bootstrap else [])
+    return command + variant_flags(grid) + (["--no-truncation-bootstrap"] if grid.no_bootstrap else [])
 
 
-def backend_flags(grid: Grid) -> list[str]:
-    return ["--env-backend", grid.env_backend] if grid.env_backend != "gymnasium" else []
+def variant_flags(grid: Grid) -> list[str]:
+    """The flags of the grid's env backend and named settings, where they are not the default."""
+    return ([] if grid.env_backend == "gymnasium" else ["--env-backend", grid.env_backend]) + (
+        [] if grid.settings == "study" else ["--settings", grid.settings])
 
 
 def interrupted_population(run_dir: Path) -> list[str]:

@@ -65,6 +65,8 @@ class Args(runs.RunOptions):
                                          "bootstrap: as a termination, as the study's SB3 (< 1.4.0) did, in run "
                                          f"directories ending in {runs.NO_BOOTSTRAP_SUFFIX}")
     seed: int = setting(TASK, 1, "seeds torch and the environments", low=0)
+    settings: Literal[("study", *envs.NAMED_SETTINGS)] = setting(TASK, "study", "the task's settings: the study's "
+                                                                 "(below), or other named ones (envs.NAMED_SETTINGS)")
     env_backend: Literal["gymnasium", "envpool"] = setting(TASK, "gymnasium", "envpool: EnvPool's C++ vector env "
                                                            f"(envs.ENVPOOL_TASKS), in directories ending in "
                                                            f"{runs.ENVPOOL_SUFFIX}")

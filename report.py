@@ -80,7 +80,8 @@ MIN_SEEDS = 3  # on our side, for a mark, a confidence interval or a probability
 # them says in a title, and in the headline's rows. The runs made the default way: "".
 VARIANT_TITLES = {NO_BOOTSTRAP_SUFFIX: ("time limits as terminations, as the study's Stable-Baselines3 ran",
                                         "as the study ran"),
-                  ENVPOOL_SUFFIX: ("EnvPool's envs", "EnvPool")}
+                  ENVPOOL_SUFFIX: ("EnvPool's envs", "EnvPool"),
+                  "__cleanrl": ("CleanRL's settings (--settings cleanrl)", "CleanRL's settings")}
 DEFAULT_TITLE = "time limits bootstrapped (the default)"
 
 

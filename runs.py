@@ -42,10 +42,12 @@ NO_BOOTSTRAP_SUFFIX = "__no-truncation-bootstrap"  # run directories of --no-tru
 ENVPOOL_SUFFIX = "__envpool"  # run directories of --env-backend envpool runs
 # The ways of making a run that its key keeps apart, so that runs made differently never share a directory name or a
 # table cell: each setting's value for the runs made the default way, and the suffix of the others' directories.
-VARIANT_SETTINGS = {"truncation_bootstrap": (True, NO_BOOTSTRAP_SUFFIX), "env_backend": ("gymnasium", ENVPOOL_SUFFIX)}
+VARIANT_SETTINGS = {"truncation_bootstrap": (True, NO_BOOTSTRAP_SUFFIX), "env_backend": ("gymnasium", ENVPOOL_SUFFIX),
+                    "settings": ("study", "__{}")}  # __cleanrl for --settings cleanrl
 # Settings added after the first checkpoints were written, with the behaviour those runs had: a resumed old run
 # keeps computing what it computed.
-LEGACY_SETTINGS = {"clip_feed": "last-epoch", "truncation_bootstrap": True, "env_backend": "gymnasium"}
+LEGACY_SETTINGS = {"clip_feed": "last-epoch", "truncation_bootstrap": True, "env_backend": "gymnasium",
+                   "settings": "study"}
 RUN_FILES = ("checkpoint.pt", "config.json", "episodes.csv", "updates.csv", "summary.json", "eval.json", "videos")
 EPISODE_COLUMNS = ("global_step", "return", "length")
 # One row per update, after its global step: each column's TensorBoard scalar, its ε and learning rate, then the
@@ -238,7 +240,7 @@ def run_settings(args_class, env_id: str, given: dict):
     """The settings of a run of `env_id` (a registered gymnasium id): `given` (fields) over the task's study settings
     over the field defaults, with the values that its strategy resolved from them (for config.json). ValueError naming
     the flags: a setting out of range, or settings that make_clip_schedule refuses. grid.py checks its runs here."""
-    args = args_class(**{**envs.task_settings(env_id), **given, "env_id": env_id})
+    args = args_class(**{**envs.task_settings(env_id, given.get("settings", "study")), **given, "env_id": env_id})
     envs.check_backend(args)
     schedule = schedules.make_clip_schedule(args)
     args.clip_end = getattr(schedule, "clip_end", args.clip_end)
@@ -376,7 +378,7 @@ def saved_config(state: dict, source: str) -> dict:
 def variant_suffix(settings: dict) -> str:
     """'' for a run made the default way, else the suffixes of the ways it was made otherwise (VARIANT_SETTINGS), from
     its settings (a config.json, or flags: a setting that is missing or None is the default)."""
-    return "".join(suffix for key, (default, suffix) in VARIANT_SETTINGS.items()
+    return "".join(suffix.format(settings[key]) for key, (default, suffix) in VARIANT_SETTINGS.items()
                    if settings.get(key) not in (None, default))
 
 

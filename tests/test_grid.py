@@ -101,6 +101,8 @@ def test_directories_in_the_way_stop_the_grid_before_it_starts(tmp_path, capsys)
     (["--out"], "--out needs a value"),
     (["--out=x"], "unknown option '--out=x' (see --help)"),
     (["--runs-per-process", "0"], "--runs-per-process: '0' is not a positive integer"),
+    (["--settings", "zoo"], "--settings: 'zoo'; allowed: study, cleanrl"),
+    (["--env-backend", "brax"], "--env-backend: 'brax'; allowed: gymnasium, envpool"),
 ])
 def test_bad_options(argv, message):
     with pytest.raises(grid.UsageError) as error:
@@ -288,3 +290,13 @@ def test_a_population_task_starts_as_its_members_stand(tmp_path):
         member.mkdir(exist_ok=True)
         torch.save({"format": runs.CHECKPOINT_FORMAT, "finished": False}, member / "checkpoint.pt")
     assert grid.task_command(directory, 0)[0][-1] == "--resume"
+
+
+def test_named_settings_and_the_env_backend_are_variants_of_the_grid(tmp_path):
+    made = grid.grid_runs(checked(tmp_path, "--envs", "Hopper-v5", "--schedules", "constant", "--seeds", "1",
+                                  "--settings", "cleanrl", "--env-backend", "envpool"))
+    assert [run.run_dir.name for run in made] == [f"Hopper-v5__constant__1{runs.ENVPOOL_SUFFIX}__cleanrl"]
+    assert made[0].command[-4:] == ["--env-backend", "envpool", "--settings", "cleanrl"]
+    assert made[0].budget == envs.NAMED_SETTINGS["cleanrl"]["Hopper-v5"]["total_timesteps"]
+    with pytest.raises(grid.UsageError, match="--settings cleanrl has settings for Hopper-v5"):
+        checked(tmp_path, "--envs", "CartPole-v1", "--settings", "cleanrl")

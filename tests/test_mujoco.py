@@ -130,3 +130,23 @@ def test_video_renders_off_screen_without_a_display(tmp_path):
     videos = list((tmp_path / "run" / "videos").glob("*.mp4"))
     assert len(videos) == 1 and imageio_ffmpeg.count_frames_and_secs(str(videos[0]))[0] >= 30
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+# CleanRL's ppo_continuous_action.py on the MuJoCo robots (the PPO paper's settings), written out independently
+CLEANRL = dict(total_timesteps=1_000_000, num_envs=1, num_steps=2048, minibatch_size=64, update_epochs=10,
+               learning_rate=3e-4, lr_schedule="linear", gamma=0.99, gae_lambda=0.95, clip_init=0.2, ent_coef=0.0,
+               vf_coef=0.5, max_grad_norm=0.5, net_arch=[64, 64], activation="tanh", ortho_init=True,
+               log_std_init=0.0, normalize=True)
+
+
+@pytest.mark.parametrize("env_id", MUJOCO)
+def test_cleanrl_settings_are_a_variant_of_their_own(env_id, tmp_path, cli):
+    settings = resolve("--env-id", env_id, "--settings", "cleanrl")
+    assert {key: settings[key] for key in CLEANRL} == CLEANRL and settings["settings"] == "cleanrl"
+    assert runs.variant_suffix(settings) == "__cleanrl"
+    assert runs.variant_suffix(resolve("--env-id", env_id)) == ""  # the Zoo's: the task's own settings
+    code, _, err = cli("--env-id", "CartPole-v1", "--settings", "cleanrl", "--run-dir", tmp_path / "run")
+    assert code == 2 and "--settings cleanrl has settings for Hopper-v5, Walker2d-v5, HalfCheetah-v5, not " \
+                          "CartPole-v1" in err and not (tmp_path / "run").exists()
+    assert "--settings cleanrl, for Hopper-v5, Walker2d-v5, HalfCheetah-v5" in envs.settings_help(
+        runs.saved_settings(ppo_clip.Args()))  # what --help prints after the flags
