@@ -2,6 +2,7 @@
 
     python benchmarks/population.py --task Pendulum-v1 --iterations 2
     python benchmarks/population.py --task CartPole-v1 --iterations 20 --sizes 1,5,25 --singles 3 --compile
+    python benchmarks/population.py --task Hopper-v5 --iterations 2 --env-backend envpool
 
 For one task at its study settings, the same few iterations: a population of each size in --sizes, one process
 each, and --singles single runs (ppo_clip.py), one process each, one after another. Every process has one torch
@@ -31,19 +32,19 @@ sys.path.insert(0, str(ROOT))
 PIECES = ("env steps", "rollout inference", "loss and backward", "Adam", "the rest")
 
 
-def settings(task: str, iterations: int) -> tuple[list[str], int]:
-    """The flags of a run of `iterations` iterations of `task` at its settings, and its steps; a task that is not
-    one exits with the trainer's message."""
+def settings(task: str, iterations: int, backend: str = "gymnasium") -> tuple[list[str], int]:
+    """The flags of a run of `iterations` iterations of `task` at its settings on `backend`, and its steps; a task
+    that is not one exits with the trainer's message."""
     import ppo_clip
     import runs
 
+    flags = ["--env-id", task, "--env-backend", backend]
     try:
-        args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(["--env-id", task]))
-    except runs.UsageError as error:
+        args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(flags))
+    except (runs.UsageError, ImportError) as error:
         raise SystemExit(f"population.py: error: {str(error).replace('--env-id', '--task')}") from None
     steps = iterations * args.num_envs * args.num_steps
-    return ["--env-id", task, "--total-timesteps", str(steps), "--eval-episodes", "0", "--checkpoint-interval",
-            "1e9"], steps
+    return [*flags, "--total-timesteps", str(steps), "--eval-episodes", "0", "--checkpoint-interval", "1e9"], steps
 
 
 def timed(owner, name: str, totals: dict, piece: str) -> None:
@@ -60,7 +61,7 @@ def timed(owner, name: str, totals: dict, piece: str) -> None:
     setattr(owner, name, wrapper)
 
 
-def measure_population(task: str, iterations: int, size: int) -> dict:
+def measure_population(task: str, iterations: int, size: int, backend: str) -> dict:
     """One population of `size` members in this process, with the time of each piece (PIECES)."""
     import gymnasium
     import torch
@@ -68,7 +69,10 @@ def measure_population(task: str, iterations: int, size: int) -> dict:
     import population
 
     totals = dict.fromkeys(PIECES, 0.0)
-    timed(gymnasium.vector.SyncVectorEnv, "step", totals, "env steps")
+    import envs
+
+    timed(envs.EnvPoolVectorEnv if backend == "envpool" else gymnasium.vector.SyncVectorEnv, "step", totals,
+          "env steps")
     timed(population.StackedAgent, "__call__", totals, "rollout inference")
     timed(torch.Tensor, "backward", totals, "loss and backward")
     original_init = population.Population.__init__
@@ -79,7 +83,7 @@ def measure_population(task: str, iterations: int, size: int) -> dict:
         timed(self.optimizer, "step", totals, "Adam")
 
     population.Population.__init__ = init
-    flags, steps = settings(task, iterations)
+    flags, steps = settings(task, iterations, backend)
     with tempfile.TemporaryDirectory() as out:
         code = population.main([*flags, "--members", ",".join(f"constant:{seed}" for seed in range(1, size + 1)),
                                 "--out", out])
@@ -90,8 +94,8 @@ def measure_population(task: str, iterations: int, size: int) -> dict:
     return {"size": size, "steps": steps, "seconds": seconds, "pieces": totals}
 
 
-def single_seconds(task: str, iterations: int, seed: int, compile_loss: bool) -> float:
-    flags, _ = settings(task, iterations)
+def single_seconds(task: str, iterations: int, seed: int, compile_loss: bool, backend: str) -> float:
+    flags, _ = settings(task, iterations, backend)
     with tempfile.TemporaryDirectory() as out:
         result = subprocess.run([sys.executable, str(ROOT / "ppo_clip.py"), *flags, "--seed", str(seed),
                                  "--run-dir", out, *(["--compile"] if compile_loss else [])],
@@ -101,9 +105,9 @@ def single_seconds(task: str, iterations: int, seed: int, compile_loss: bool) ->
         return json.loads((Path(out) / "summary.json").read_text())["train_seconds"]
 
 
-def report(task: str, populations: list[dict], singles: list[float]) -> str:
+def report(task: str, populations: list[dict], singles: list[float], backend: str) -> str:
     single = sum(singles) / len(singles)
-    lines = [f"{task}, {populations[0]['steps']:,} steps a run; single run: {single:.1f} s "
+    lines = [f"{task} on {backend}'s envs, {populations[0]['steps']:,} steps a run; single run: {single:.1f} s "
              f"({3600 / single:.0f} runs per core-hour, mean of {len(singles)})",
              "  N   seconds   runs per core-hour   ratio to single runs"]
     for measurement in populations:
@@ -115,13 +119,13 @@ def report(task: str, populations: list[dict], singles: list[float]) -> str:
         f"{piece} {seconds / largest['size']:.2f} s ({seconds / largest['seconds']:.0%})"
         for piece, seconds in largest["pieces"].items()))
     outside = largest["seconds"] - largest["pieces"]["env steps"]
-    single_outside = single - single_env_seconds(task, populations[0]["steps"])
+    single_outside = single - single_env_seconds(task, populations[0]["steps"], backend)
     lines.append(f"outside env steps: {outside / largest['size']:.2f} s per run against {single_outside:.2f} s for a "
                  f"single run: {single_outside * largest['size'] / outside:.2f}×")
     return "\n".join(lines)
 
 
-def single_env_seconds(task: str, steps: int) -> float:
+def single_env_seconds(task: str, steps: int, backend: str) -> float:
     """Seconds a single run's vector env spends stepping `steps` steps with random actions (its env-step time)."""
     import numpy as np
 
@@ -129,7 +133,8 @@ def single_env_seconds(task: str, steps: int) -> float:
     import ppo_clip
     import runs
 
-    args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(["--env-id", task]))
+    args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(
+        ["--env-id", task, "--env-backend", backend]))
     vec_env = envs.base_vector_env(envs.make_vec_env(args, args.num_envs))  # as measure_population times it
     vec_env.reset(seed=0)
     vec_env.action_space.seed(0)
@@ -147,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sizes", default="1,5,25", help="population sizes (default 1,5,25)")
     parser.add_argument("--singles", type=int, default=3, help="single runs timed (default 3)")
     parser.add_argument("--compile", action="store_true", help="the single runs with --compile")
+    parser.add_argument("--env-backend", default="gymnasium", choices=("gymnasium", "envpool"))
     parser.add_argument("--json", type=Path, help="also write the measurements here")
     parser.add_argument("--measure", type=int, help=argparse.SUPPRESS)  # one population, in this process
     args = parser.parse_args(argv)
@@ -158,22 +164,24 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--sizes: {args.sizes!r} is not a comma list of population sizes")
     if not sizes or min(sizes) < 1:
         parser.error("--sizes: every population size must be at least 1")
-    settings(args.task, args.iterations)  # a bad task: one line
+    settings(args.task, args.iterations, args.env_backend)  # a bad task: one line
     if args.measure:
-        print(json.dumps(measure_population(args.task, args.iterations, args.measure)))
+        print(json.dumps(measure_population(args.task, args.iterations, args.measure, args.env_backend)))
         return 0
     populations = []
     for size in sorted(sizes):
         result = subprocess.run([sys.executable, __file__, "--task", args.task, "--iterations", str(args.iterations),
-                                 "--measure", str(size)], capture_output=True, text=True)
+                                 "--env-backend", args.env_backend, "--measure", str(size)], capture_output=True,
+                                text=True)
         if result.returncode:
             raise SystemExit(result.stderr.strip().splitlines()[-1])
         populations.append(json.loads(result.stdout.strip().splitlines()[-1]))
-    singles = [single_seconds(args.task, args.iterations, seed, args.compile) for seed in range(1, args.singles + 1)]
-    print(report(args.task, populations, singles))
+    singles = [single_seconds(args.task, args.iterations, seed, args.compile, args.env_backend)
+               for seed in range(1, args.singles + 1)]
+    print(report(args.task, populations, singles, args.env_backend))
     if args.json:
-        args.json.write_text(json.dumps({"task": args.task, "populations": populations, "singles": singles},
-                                        indent=2))
+        args.json.write_text(json.dumps({"task": args.task, "env_backend": args.env_backend,
+                                         "populations": populations, "singles": singles}, indent=2))
     return 0
 
 

@@ -61,6 +61,7 @@ def test_throughput_runs_both_implementations_on_the_same_work(tmp_path):
     ("throughput.py", ["--iterations", "0"], ["--iterations", "at least 1"]),
     ("population.py", ["--task", "Foo-v0"], ["--task 'Foo-v0'", "CartPole-v1"]),
     ("population.py", ["--sizes", "1,x"], ["--sizes", "'1,x'"]),
+    ("env_backends.py", ["--tasks", "HopperBulletEnv-v0"], ["--tasks", "'HopperBulletEnv-v0'", "Hopper-v5"]),
 ])
 def test_bad_options_name_the_flag(script, args, words):
     process = subprocess.run([sys.executable, f"benchmarks/{script}", *args], cwd=ROOT, capture_output=True,
@@ -98,3 +99,13 @@ def test_population_benchmark_times_populations_and_single_runs(tmp_path):
     single = results["singles"][0]
     ratio = 3600 * 2 / largest["seconds"] * single / 3600
     assert f"{ratio:.2f}×" in process.stdout and "where the time of N = 2 goes" in process.stdout
+
+
+def test_env_backends_benchmark_steps_both_backends(tmp_path):
+    pytest.importorskip("envpool")
+    process = subprocess.run([sys.executable, "benchmarks/env_backends.py", "--tasks", "CartPole-v1", "--steps", "50",
+                              "--repeats", "1"], cwd=ROOT, capture_output=True, text=True)
+    assert process.returncode == 0, process.stderr[-3000:]
+    rows = [line.split() for line in process.stdout.splitlines()[1:]]
+    assert [row[:2] for row in rows] == [["CartPole-v1", "1"], ["CartPole-v1", "200"]]  # 1 env, 25 × n_envs
+    assert all(float(row[2].replace(",", "")) > 0 and row[4].endswith("×") for row in rows)
