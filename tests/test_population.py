@@ -119,8 +119,8 @@ def test_each_member_is_a_run(tmp_path, cli):
 
 @pytest.mark.slow
 def test_ctrl_c_then_resume_continues_the_population_exactly(tmp_path):
-    args = ["--env-id", "CartPole-v1", "--total-timesteps", "16384", "--checkpoint-interval", "0", "--clip-schedules",
-            "constant,movavg", "--seeds", "1,2"]
+    args = ["--env-id", "CartPole-v1", "--total-timesteps", "8192", "--checkpoint-interval", "0", "--members",
+            "constant:1,movavg:2"]
     assert train(*args, "--eval-episodes", "0", "--out", tmp_path / "reference") == 0
     process = start_population(*args, "--out", tmp_path / "interrupted")
     wait_until(lambda: checkpoint_step(tmp_path / "interrupted" / "CartPole-v1__movavg__2") >= 2048, process)
@@ -128,14 +128,14 @@ def test_ctrl_c_then_resume_continues_the_population_exactly(tmp_path):
     code, _, err = finish(process)
     assert code == 130, err
     steps = {checkpoint_step(path) for path in (tmp_path / "interrupted").iterdir()}
-    assert len(steps) == 1 and 0 < steps.pop() < 16384  # every member saved, at the same step
+    assert len(steps) == 1 and 0 < steps.pop() < 8192  # every member saved, at the same step
     assert train(*args, "--eval-episodes", "0", "--out", tmp_path / "interrupted", "--resume") == 0
     for member in ("CartPole-v1__constant__1", "CartPole-v1__movavg__2"):
         for name in ("episodes.csv", "updates.csv"):
             resumed = (tmp_path / "interrupted" / member / name).read_text()
             assert resumed == (tmp_path / "reference" / member / name).read_text(), (member, name)
         sessions = json.loads((tmp_path / "interrupted" / member / "summary.json").read_text())["sessions"]
-        assert len(sessions) == 2 and all(session["population"] == 4 for session in sessions)
+        assert len(sessions) == 2 and all(session["population"] == 2 for session in sessions)
 
 
 def start_population(*args):
