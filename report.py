@@ -21,6 +21,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
     improvement[_GROUP]       (and .png) P(strategy improves on constant), rliable, 95% stratified bootstrap CIs,
                               over the tasks where every strategy has the most seeds (≥ 3), and each group's share
     compute                   training time per task, its speed, the CPUs and whether the loss was compiled
+    gaits                     per run of a task in GAITS (Hopper-v5), every variant: its deterministic evaluation,
+                              Metric II, and its gait (hops above 1,500, else stands)
     curves_GROUP.png          learning curves per task group: mean over seeds, light band ± std, dark band ± s.e.
     schedules.png             ε against t/T, a panel per ε0; a strategy whose ε follows the run: the ε its runs used
     clipped_objective.png     the clipped objective against r for Â > 0 and Â < 0 at a few t
@@ -96,6 +98,9 @@ NOT_RECORDED = "not recorded"  # runs made before summary.json listed their sess
 # The return a task counts as learnt at, where gymnasium registers none (else its spec's reward_threshold). Pendulum:
 # a policy that swings the pole up and holds it ends its episodes above -200; one that has not, far below.
 THRESHOLDS = {"Pendulum-v1": -200.0}
+# Tasks whose runs settle into one gait or another: (the deterministic evaluation above which a run has the first,
+# its name, the other's name). Hopper-v5 learns to hop, or only to stand (about 1,000: the healthy reward alone).
+GAITS = {"Hopper-v5": (1500.0, "hops", "stands")}
 
 
 class ReportError(Exception):
@@ -117,6 +122,7 @@ class FinishedRun:
     clip_ranges: np.ndarray = field(default_factory=lambda: np.zeros(0))  # the ε it used
     clip_init: float = 0.2  # ε0
     sessions: list[dict] | None = None  # summary.json's record of how each session trained (None: not recorded)
+    evaluation: float | None = None  # eval.json's mean return of the deterministic policy (None: not evaluated)
 
     @property
     def metric_one(self) -> float:
@@ -151,11 +157,12 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
                             f"{run_dir.relative_to(runs_dir)}")
             continue
         clip_steps, clip_ranges = read_columns(run_dir / "updates.csv", "global_step", "clip_range")
-        summary_path = run_dir / "summary.json"
+        summary_path, eval_path = run_dir / "summary.json", run_dir / "eval.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        evaluation = json.loads(eval_path.read_text())["mean_return"] if eval_path.exists() else None
         runs.append(FinishedRun(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir,
                                 key[3], summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
-                                config.get("clip_init", FinishedRun.clip_init), summary.get("sessions")))
+                                config.get("clip_init", FinishedRun.clip_init), summary.get("sessions"), evaluation))
     for variant in sorted({key[3] for key in keys}):
         variant_keys = {key for key in keys if key[3] == variant}
         envs, schedules, seeds = ({key[i] for key in variant_keys} for i in range(3))
@@ -576,6 +583,27 @@ def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: P
                           "the higher Metric II (all: over the task's cells, 95% CI)")
 
 
+def gait_table(runs: list[FinishedRun], out: Path) -> list[str]:
+    """Per run of a task in GAITS, every variant (the calibration of a task's settings): its deterministic
+    evaluation, Metric II, and whether it moves (evaluation above the task's level) or stays put."""
+    rows = []
+    for env_id, (level, moves, stays) in GAITS.items():
+        for run in sorted((run for run in runs if run.env_id == env_id), key=lambda run: (run.variant, run.schedule,
+                                                                                           run.seed)):
+            gait = "" if run.evaluation is None else moves if run.evaluation > level else stays
+            rows.append([env_id + run.variant, run.schedule, str(run.seed), "—" if run.evaluation is None else
+                         f"{run.evaluation:.1f}", f"{run.metric_two:.1f}", gait])
+    if not rows:
+        return []
+    header = ["task", "strategy", "seed", "evaluation", "Metric II", "gait"]
+    with open(out / "gaits.csv", "w", newline="") as file:
+        csv.writer(file).writerows([header, *rows])
+    levels = "; ".join(f"{env_id}: {moves} above an evaluation of {level:g}, else {stays}"
+                       for env_id, (level, moves, stays) in GAITS.items())
+    return [write_markdown(out / "gaits.md", header, rows, "Each run's deterministic evaluation, Metric II and gait "
+                           f"({levels}), by variant")]
+
+
 def compute_table(variant: Variant) -> list[str]:
     rows = []
     for env_id in variant.envs:
@@ -830,6 +858,7 @@ def main(argv: list[str] | None = None) -> int:
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
     if references and variants[0].suffix == "":
         sections.insert(0, headline_table(variants, out))
+    sections += gait_table(runs, out)
     objective_figure(out)
     problem_section = "\n".join(["### Missing or incomplete runs", "", *(f"- {p}" for p in problems or ["none"])])
     (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}",

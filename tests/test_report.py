@@ -484,3 +484,19 @@ def test_envpool_runs_are_a_variant_of_their_own(tmp_path):
     assert read_csv(out / "metric_II__envpool.csv")[1][1] == "-170.0 ± 0.0"
     assert "EnvPool's envs" in (out / "metric_II__envpool.md").read_text()
     assert run_dir.name == "Pendulum-v1__constant__3"  # the key is the config's, whatever the directory's name
+
+
+def test_gaits_say_which_hopper_runs_hop(tmp_path):
+    for seed, (evaluation, level) in enumerate([(1028.6, 400.0), (2410.0, 1800.0)], start=1):
+        run_dir = make_run(tmp_path / "runs", "Hopper-v5", "constant", seed, [level] * 100, summary=True)
+        (run_dir / "eval.json").write_text(json.dumps({"mean_return": evaluation, "episodes": 10}))
+    make_run(tmp_path / "runs" / "cleanrl", "Hopper-v5", "constant", 1, [2200.0] * 100, summary=True,
+             config={"settings": "cleanrl"})  # not evaluated
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    assert read_csv(out / "gaits.csv") == [
+        ["task", "strategy", "seed", "evaluation", "Metric II", "gait"],
+        ["Hopper-v5", "constant", "1", "1028.6", "400.0", "stands"],
+        ["Hopper-v5", "constant", "2", "2410.0", "1800.0", "hops"],
+        ["Hopper-v5__cleanrl", "constant", "1", "—", "2200.0", ""]]
+    assert "Hopper-v5: hops above an evaluation of 1500, else stands" in (out / "gaits.md").read_text()
