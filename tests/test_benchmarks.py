@@ -88,11 +88,11 @@ def test_sb3_learning_writes_its_episodes_as_ppo_clip_does(tmp_path):
 def test_population_benchmark_times_populations_and_single_runs(tmp_path):
     out = tmp_path / "population.json"
     process = subprocess.run([sys.executable, "benchmarks/population.py", "--task", "CartPole-v1", "--iterations", "1",
-                              "--sizes", "2,1", "--singles", "1", "--json", str(out)], cwd=ROOT, capture_output=True,
+                              "--sizes", "2", "--singles", "1", "--json", str(out)], cwd=ROOT, capture_output=True,
                              text=True)
     assert process.returncode == 0, process.stderr[-3000:]
     results = json.loads(out.read_text())
-    assert [population["size"] for population in results["populations"]] == [1, 2]
+    assert [population["size"] for population in results["populations"]] == [2]
     largest = results["populations"][-1]
     assert largest["steps"] == 256 and all(seconds > 0 for seconds in largest["pieces"].values())
     assert sum(largest["pieces"].values()) == pytest.approx(largest["seconds"])

@@ -124,8 +124,8 @@ def test_a_task_envpool_does_not_run_here_is_one_line(env_id, tmp_path, cli):
 @pytest.mark.slow
 def test_a_resumed_envpool_run_starts_new_episodes_and_ends_at_its_budget(tmp_path):
     run_dir = tmp_path / "run"
-    args = ["--env-id", "Pendulum-v1", "--env-backend", "envpool", "--num-steps", "64", "--total-timesteps", "12800",
-            "--checkpoint-interval", "0", "--run-dir", run_dir]
+    args = ["--env-id", "Pendulum-v1", "--env-backend", "envpool", "--num-steps", "64", "--update-epochs", "2",
+            "--total-timesteps", "6144", "--checkpoint-interval", "0", "--run-dir", run_dir]
     process = start(*args)
     wait_until(lambda: checkpoint_step(run_dir) >= 1024, process)
     process.send_signal(signal.SIGTERM)
@@ -135,6 +135,6 @@ def test_a_resumed_envpool_run_starts_new_episodes_and_ends_at_its_budget(tmp_pa
     code, _, err = finish(start("--resume", "--run-dir", run_dir))
     assert code == 0, err
     summary = json.loads((run_dir / "summary.json").read_text())
-    assert summary["finished"] and summary["global_step"] == 12800
+    assert summary["finished"] and summary["global_step"] == 6144
     first, second = summary["sessions"]
     assert "new_episodes" not in first and second["new_episodes"] is True
