@@ -124,3 +124,21 @@ def test_readme_marker_without_its_table_is_an_error(tmp_path):
     (tmp_path / "out").mkdir()
     with pytest.raises(report.ReportError, match="metric_IX.md"):
         report.update_readme(readme, tmp_path / "out")
+
+
+def test_the_docs_table_of_the_study_settings_is_the_registry():
+    # docs/method.md writes envs.STUDY_SETTINGS out for readers; each number of its table must be the registry's
+    text = (ROOT / "docs" / "method.md").read_text()
+    table = text.split("## The study's settings", 1)[1].split("\n\n")[2]
+    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in table.splitlines()[2:]]
+    assert [envs.gymnasium_id(row[0].split(" → ")[0]) for row in rows] == envs.study_tasks()
+    defaults = dict(ppo_clip.Args().__dict__)
+    for article_id, total, num_envs, num_steps, batch, epochs, gamma, lam, lr, _ in rows:
+        settings = {**defaults, **envs.task_settings(envs.gymnasium_id(article_id.split(" → ")[0]))}
+        assert (settings["total_timesteps"], settings["num_envs"], settings["num_steps"], settings["minibatch_size"],
+                settings["update_epochs"], settings["gamma"], settings["gae_lambda"]) == (
+            int(float(total)), int(num_envs), int(num_steps), int(batch), int(epochs), float(gamma), float(lam)), \
+            article_id
+        schedule, _, rate = lr.rpartition(" ")
+        assert (settings["lr_schedule"], settings["learning_rate"]) == (
+            "linear" if schedule else "constant", float(rate) if rate else 3e-4), article_id
