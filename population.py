@@ -312,16 +312,14 @@ class Population:
         args, members, n = self.args, self.members, len(self.members)
         batch_size = args.num_envs * args.num_steps
         num_iterations = -(-args.total_timesteps // batch_size)
-        iteration, stop = members[0].run.iteration, None
+        iteration = members[0].run.iteration
         last_save = time.time()
         while iteration < num_iterations:
             iteration += 1
             episodes = self.collect_rollout()
             global_step = members[0].global_step
             clip_ranges = [member.schedule.value(global_step, args.total_timesteps) for member in members]
-            learning_rate = args.learning_rate
-            if args.lr_schedule == "linear":
-                learning_rate *= max(1.0 - global_step / args.total_timesteps, 0.0)
+            learning_rate = ppo_clip.learning_rate_at(args, global_step)
             for group in self.optimizer.param_groups:
                 group["lr"] = learning_rate
             advantages, returns = ppo_clip.compute_gae(self.buffer.rewards, self.buffer.values,
@@ -334,8 +332,7 @@ class Population:
                 member.schedule.observe(stats[i][ppo_clip.CLIP_FEEDS[member.args.clip_feed]])
                 stats[i]["losses/explained_variance"] = runs.explained_variance(values[i], targets[i])
                 member.run.log(global_step, episodes[i], clip_ranges[i], learning_rate, stats[i])
-            stop = next((member for member in members if member.run.stop_requested), None)
-            if stop is not None:
+            if any(member.run.stop_requested for member in members):  # Ctrl-C or SIGTERM: stop, checkpointed
                 break
             if iteration < num_iterations and time.time() - last_save >= args.checkpoint_interval:
                 self.save(iteration, finished=False)
@@ -345,9 +342,8 @@ class Population:
     def save(self, iteration: int, finished: bool, final: bool = False) -> list[dict]:
         """Every member's checkpoint (its final one with summary.json when `final`), all at the same step."""
         self.store_optimizer_states()
-        save = (lambda run, *a, **k: run.finish(*a, **k)) if final else (lambda run, *a, **k: run.save(*a, **k))
-        return [save(member.run, member.global_step, iteration, member.next_obs, finished=finished)
-                for member in self.members]
+        return [getattr(member.run, "finish" if final else "save")(member.global_step, iteration, member.next_obs,
+                                                                   finished=finished) for member in self.members]
 
 
 # ==============================================================================================================

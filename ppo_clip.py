@@ -304,6 +304,12 @@ def make_optimizer(agent: ActorCritic, args: Args) -> torch.optim.Adam:
     over tensors (the same arithmetic)."""
     return torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
 
+
+def learning_rate_at(args: Args, global_step: int) -> float:
+    """The learning rate: constant, or decayed linearly to 0 with the same progress t/T as ε."""
+    decay = max(1.0 - global_step / args.total_timesteps, 0.0) if args.lr_schedule == "linear" else 1.0
+    return args.learning_rate * decay
+
 # ==== 3. Rollout ===============================================================================================
 
 
@@ -529,9 +535,7 @@ def train(args: Args, run: runs.Run) -> dict:
             clip_range = schedule.value(global_step, args.total_timesteps)
 
             # The learning rate: constant, or decayed linearly to 0 with the same progress.
-            learning_rate = args.learning_rate
-            if args.lr_schedule == "linear":
-                learning_rate *= max(1.0 - global_step / args.total_timesteps, 0.0)
+            learning_rate = learning_rate_at(args, global_step)
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate
 
