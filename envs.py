@@ -311,6 +311,12 @@ def check_spaces(observation_space: gym.Space, action_space: gym.Space, env_id: 
 # --------------------------------------------------------------------------------------------------------------
 
 
+def time_feature_space(space: gym.spaces.Box) -> gym.spaces.Box:
+    """An observation space with the time feature appended: its bounds and [0, 1], float32."""
+    return gym.spaces.Box(np.append(space.low, 0.0).astype(np.float32), np.append(space.high, 1.0).astype(np.float32),
+                          dtype=np.float32)
+
+
 class TimeFeature(gym.Wrapper):
     """Append the remaining-time feature 1 − k/K to the observation (k steps taken this episode, K the time limit).
 
@@ -322,10 +328,7 @@ class TimeFeature(gym.Wrapper):
         self.max_steps = max_steps or (env.spec.max_episode_steps if env.spec else None)
         if not self.max_steps:
             raise ValueError("TimeFeature needs a time limit: the env has no max_episode_steps")
-        low, high = env.observation_space.low, env.observation_space.high
-        self.observation_space = gym.spaces.Box(
-            np.append(low, 0.0).astype(np.float32), np.append(high, 1.0).astype(np.float32), dtype=np.float32
-        )
+        self.observation_space = time_feature_space(env.observation_space)
         self.steps = 0
 
     def _with_feature(self, observation):
@@ -561,10 +564,7 @@ class EnvPoolVectorEnv(gym.vector.VectorEnv):
         self.make = lambda seed: envpool.make_gymnasium(env_id, num_envs=num_envs, seed=seed, **limit)
         self.pool, self.num_envs, self.time_feature = self.make(0), num_envs, time_feature
         self.max_steps = self.pool.spec.config.max_episode_steps
-        space = self.pool.observation_space
-        if time_feature:  # as TimeFeature's
-            space = gym.spaces.Box(np.append(space.low, 0.0).astype(np.float32),
-                                   np.append(space.high, 1.0).astype(np.float32), dtype=np.float32)
+        space = time_feature_space(self.pool.observation_space) if time_feature else self.pool.observation_space
         self.single_observation_space, self.single_action_space = space, self.pool.action_space
         self.observation_space = gym.vector.utils.batch_space(space, num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, num_envs)
@@ -817,7 +817,6 @@ def wrapper_chain(env: gym.Env) -> list[gym.Env]:
     while isinstance(chain[-1], gym.Wrapper):
         chain.append(chain[-1].env)
     return chain
-
 
 
 def obs_dtype(dtype: np.dtype) -> torch.dtype:

@@ -216,6 +216,8 @@ class PlannedRun:
     run_dir: Path
     budget: int  # total timesteps
     command: list[str]  # ppo_clip.py's, before start_flags
+    env_id: str
+    member: tuple[str, int]  # (strategy, seed): how population.py --members names it
 
 
 def grid_runs(grid: Grid) -> list[PlannedRun]:
@@ -237,7 +239,7 @@ def grid_runs(grid: Grid) -> list[PlannedRun]:
                 command += variant_flags(grid)
                 if grid.no_bootstrap:
                     command.append("--no-truncation-bootstrap")
-                made.append(PlannedRun(grid.out / name, budget, command))
+                made.append(PlannedRun(grid.out / name, budget, command, env_id, (strategy, seed)))
     return made
 
 
@@ -305,63 +307,47 @@ def variant_flags(grid: Grid) -> list[str]:
         [] if grid.settings == "study" else ["--settings", grid.settings])
 
 
-def interrupted_population(run_dir: Path) -> list[str]:
-    """The members of the population that the interrupted run in `run_dir` was last trained in, with their steps."""
+def saved_population(run_dir: Path) -> tuple[list[str], int | None]:
+    """The members of the population that the interrupted run in `run_dir` was last trained in (none for a single
+    run), and the step of its checkpoint."""
     try:
         state = runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume")
     except runs.UsageError:
-        return []
-    return state.get("sessions", [{}])[-1].get("population_members", [])
+        return [], None
+    return state.get("sessions", [{}])[-1].get("population_members", []), state.get("global_step")
 
 
 def pack(grid: Grid, pending: list[PlannedRun], found: dict[Path, str]) -> list[Task]:
     """The processes that make the pending runs. With --runs-per-process N, runs of a task that have not started go
     into populations of up to N; an interrupted population resumes as one where all its members are interrupted
     at one step (else, as every other run that has started, its members resume alone)."""
-    single = [Task([run.run_dir], run.command) for run in pending]
     if grid.runs_per_process == 1:
-        return single
+        return [Task([run.run_dir], run.command) for run in pending]
     by_dir, tasks, packed = {run.run_dir: run for run in pending}, [], set()
-    for run in pending:
-        if found[run.run_dir] != "interrupted" or run.run_dir in packed:
-            continue
-        members = [grid.out / name for name in interrupted_population(run.run_dir)]
-        if members and all(found.get(member) == "interrupted" for member in members) and len(
-                {checkpoint_step(member) for member in members}) == 1:
-            tasks.append(Task(members, population_command(grid, run_env(run), [run_member(by_dir[m]) for m in members],
+    saved = {run.run_dir: saved_population(run.run_dir) for run in pending if found[run.run_dir] == "interrupted"}
+    for run_dir, (names, _) in saved.items():
+        members = [grid.out / name for name in names]
+        if members and run_dir not in packed and all(member in saved for member in members) and len(
+                {saved[member][1] for member in members}) == 1:
+            run = by_dir[run_dir]
+            tasks.append(Task(members, population_command(grid, run.env_id, [by_dir[m].member for m in members],
                                                           run.budget)))
             packed.update(members)
     fresh = {}
-    for run, task in zip(pending, single, strict=True):
+    for run in pending:
         if run.run_dir in packed:
             continue
-        if found[run.run_dir] != "absent" or envs.STUDY_SETTINGS[run_env(run)].get("pixels"):
-            tasks.append(task)
+        if found[run.run_dir] != "absent" or envs.task_settings(run.env_id, grid.settings).get("pixels"):
+            tasks.append(Task([run.run_dir], run.command))
         else:
-            fresh.setdefault(run_env(run), []).append(run)
+            fresh.setdefault(run.env_id, []).append(run)
     for env_id, env_runs in fresh.items():
         count = -(-len(env_runs) // grid.runs_per_process)  # populations of even sizes, none above N
         for chunk in (env_runs[len(env_runs) * k // count:len(env_runs) * (k + 1) // count] for k in range(count)):
             tasks.append(Task([run.run_dir for run in chunk], population_command(
-                grid, env_id, [run_member(run) for run in chunk], chunk[0].budget)) if len(chunk) > 1 else
+                grid, env_id, [run.member for run in chunk], chunk[0].budget)) if len(chunk) > 1 else
                 Task([chunk[0].run_dir], chunk[0].command))
     return tasks
-
-
-def run_env(run: PlannedRun) -> str:
-    return run.command[run.command.index("--env-id") + 1]
-
-
-def run_member(run: PlannedRun) -> tuple[str, int]:
-    command = run.command
-    return command[command.index("--clip-schedule") + 1], int(command[command.index("--seed") + 1])
-
-
-def checkpoint_step(run_dir: Path) -> int | None:
-    try:
-        return runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume")["global_step"]
-    except runs.UsageError:
-        return None
 
 
 def write_task_list(out: Path, tasks: list[Task]) -> Path:
