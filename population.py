@@ -436,12 +436,10 @@ def check_members(settings: list[ppo_clip.Args]) -> None:
         raise runs.UsageError("--compile is for single runs: a population's update is vmapped, not compiled")
 
 
-def make_member(args: ppo_clip.Args, run_dir: Path, resume: bool, device: torch.device) -> Member:
-    """A member as its single run would start: its run directory (new, or its checkpoint read to resume), its
-    envs, its initial weights seeded by its seed (as ppo_clip.train does), and its own random stream after that."""
-    checkpoint = None
-    if resume:
-        checkpoint = runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
+def make_member(args: ppo_clip.Args, run_dir: Path, checkpoint: dict | None, device: torch.device) -> Member:
+    """A member as its single run would start: its run directory (new, or resumed from `checkpoint`), its envs, its
+    initial weights seeded by its seed (as ppo_clip.train does), and its own random stream after that."""
+    if checkpoint is not None:
         saved = runs.saved_config(checkpoint, f"--resume: checkpoint {run_dir / 'checkpoint.pt'}")
         if saved != runs.saved_settings(args):
             raise runs.UsageError(f"--resume: {run_dir} holds a run with other settings than this member's")
@@ -456,20 +454,20 @@ def make_member(args: ppo_clip.Args, run_dir: Path, resume: bool, device: torch.
                   schedules.make_clip_schedule(args), generator, vec_env)
 
 
-def prepare(settings, run_dirs, resume: bool, overwrite: bool) -> None:
-    """New runs: their directories made (refused if they hold a run, unless `overwrite`, which starts members over
-    that stopped before the population's first checkpoint); a resumed population: every member interrupted at the
-    same step."""
+def prepare(settings, run_dirs, resume: bool, overwrite: bool) -> list[dict | None]:
+    """Each member's checkpoint to resume from (None: a new run). New runs: their directories made (refused if they
+    hold a run, unless `overwrite`, which starts members over that stopped before the population's first
+    checkpoint); a resumed population: every member interrupted at the same step."""
     if resume:
         status = {run_dir: runs.run_status(run_dir) for run_dir in run_dirs}
         if not_interrupted := [f"{run_dir} ({found})" for run_dir, found in status.items() if found != "interrupted"]:
             raise runs.UsageError(f"--resume continues an interrupted population; not interrupted: "
                                   f"{', '.join(not_interrupted)}")
-        steps = {runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume")["global_step"] for run_dir in run_dirs}
-        if len(steps) > 1:
+        checkpoints = [runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint") for run_dir in run_dirs]
+        if len(steps := {checkpoint["global_step"] for checkpoint in checkpoints}) > 1:
             raise runs.UsageError(f"--resume: the members' checkpoints are at different steps ({sorted(steps)}): "
                                   "they were not one population; resume each as a single run")
-        return
+        return checkpoints
     if held := [run_dir for run_dir in run_dirs if runs.run_files(run_dir)
                 and (not overwrite or runs.run_status(run_dir) != "started")]:
         raise runs.UsageError(f"{held[0]} already holds a run: a population packs only runs that have not started "
@@ -478,6 +476,7 @@ def prepare(settings, run_dirs, resume: bool, overwrite: bool) -> None:
     for args, run_dir in zip(settings, run_dirs, strict=True):
         runs.prepare_run_dir(run_dir, overwrite)
         (run_dir / "config.json").write_text(runs.config_json(args))
+    return [None] * len(run_dirs)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -495,10 +494,9 @@ def main(argv: list[str] | None = None) -> int:
             raise runs.UsageError("two members would share a run directory")
         if options.resume and options.overwrite:
             raise runs.UsageError("--resume and --overwrite exclude each other")
-        prepare(settings, run_dirs, options.resume, options.overwrite)
+        checkpoints = prepare(settings, run_dirs, options.resume, options.overwrite)
         torch.set_num_threads(settings[0].torch_threads)
-        members = [make_member(args, run_dir, options.resume, device) for args, run_dir in zip(settings, run_dirs,
-                                                                                             strict=True)]
+        members = [make_member(*member, device) for member in zip(settings, run_dirs, checkpoints, strict=True)]
     except (runs.UsageError, ValueError, envs.MissingPackage) as error:
         print(f"population.py: error: {error}", file=sys.stderr)
         return 2

@@ -40,7 +40,7 @@ def member_args(env_id, seed, clip_schedule="constant", **settings):
 def test_one_update_equals_the_single_run_update(env_id, settings, tmp_path):
     # The same rollout and the same permutations: after one update every member's parameters are its single run's.
     device = torch.device("cpu")
-    members = [population.make_member(member_args(env_id, seed, schedule, **settings), tmp_path / str(seed), False,
+    members = [population.make_member(member_args(env_id, seed, schedule, **settings), tmp_path / str(seed), None,
                                       device) for seed, schedule in ((1, "constant"), (2, "zshape"), (3, "movavg"))]
     pop = population.Population(members, device)
     buffer, generator = pop.buffer, torch.Generator().manual_seed(0)
