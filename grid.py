@@ -81,8 +81,8 @@ def usage() -> str:
                          they cover (python ppo_clip.py --help lists them), in OUT/ENV__SCHEDULE__SEED__NAME
   --runs-per-process N   train up to N runs of a task that have not started in one process (population.py): each
                          is the run it would be alone, for a fraction of the core-hours; 1 (the default): one
-                         process per run. Interrupted runs resume as they were made; --compile is for the
-                         single runs, and pixel tasks (CarRacing) always run one per process
+                         process per run. Interrupted runs resume as they were made, and pixel tasks
+                         (CarRacing) always run one per process
   --python PATH          the Python to run with (default: $PYTHON, or python3 from PATH)
  slurm only:
   --partition P, --time T, --account A
@@ -298,6 +298,8 @@ def population_command(grid: Grid, env_id: str, members: list[tuple[str, int]], 
                ",".join(f"{strategy}:{seed}" for strategy, seed in members), "--out", str(grid.out)]
     if grid.scale != "1":
         command += ["--total-timesteps", str(budget)]
+    if grid.compile:
+        command.append("--compile")
     return command + variant_flags(grid) + (["--no-truncation-bootstrap"] if grid.no_bootstrap else [])
 
 

@@ -21,7 +21,10 @@ the step count.
 
 What differs from a single run is rounding: batched products round differently from single ones, so a member's
 numbers agree with its single run's to float precision, not to the bit, and then drift apart as two runs on two CPU
-models do (docs/runs.md). A population trains vector observations (no --pixels) with the sync vector env.
+models do (docs/runs.md). With --compile, the vmapped loss goes through torch.compile: several times faster on the small
+networks, and a member's numbers then depend on its population's size at float rounding too (the kernels are made
+for the population's shapes), as a --compile single run's differ from an uncompiled one's. A population trains
+vector observations (no --pixels) with the sync vector env.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import copy
 import dataclasses
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +47,10 @@ import envs
 import ppo_clip
 import runs
 import schedules
+
+# The gradients' views (StackedAgent) have the strides of the parameters they belong to, which is what the update
+# wants; autograd warns that a non-dense parameter's gradient "may impair performance" all the same.
+warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
 
 # The settings in which members may differ: the seed and the strategy, with each strategy's own parameters.
 MEMBER_SETTINGS = ("seed", "clip_schedule", "clip_init", "clip_end", "clip_alpha", "clip_window", "clip_lower",
@@ -103,7 +111,14 @@ class StackedAgent:
         with torch.no_grad():
             for name, tensor in params.items():
                 self.param_view(self.flat, name).copy_(tensor)
-        self.flat.requires_grad_()
+        # The parameters autograd sees are views of the flat tensor, their gradients views of one flat gradient that
+        # backward accumulates into in place: one Adam step and one norm per row then cover them all. (A graph that
+        # sliced a flat leaf would zero-fill a gradient of the flat tensor's size for every parameter.)
+        self.flat.grad = torch.zeros_like(self.flat)
+        self.leaves = {}
+        for name in self.layout:
+            self.leaves[name] = self.param_view(self.flat, name).requires_grad_()
+            self.leaves[name].grad = self.param_view(self.flat.grad, name)
         self.gsde = isinstance(agents[0].action_head, ppo_clip.GSDEHead)
         self.policy_step = PolicyStep(self.template)
         self.forward = vmap(self.member_forward)
@@ -116,7 +131,7 @@ class StackedAgent:
 
     @property
     def params(self) -> dict[str, torch.Tensor]:
-        return {name: self.param_view(self.flat, name) for name in self.layout}
+        return self.leaves
 
     def member_forward(self, params, buffers, obs):
         """One member's π(·|s) as its tensors (vmap returns tensors), its gSDE noise z·W, and V(s)."""
@@ -165,6 +180,28 @@ def clip_grad_norms_(flat: torch.Tensor, max_norm: float) -> torch.Tensor:
     return norms
 
 
+class StackedStatistics(ppo_clip.UpdateStatistics):
+    """ppo_clip.UpdateStatistics of N members at once: its tensors with a leading member axis, so that a minibatch's
+    statistics are stored in a few operations for the population, not a few for each member."""
+
+    def __init__(self, members: int, epochs: int, batch_size: int, minibatch_size: int, device):
+        super().__init__(epochs, batch_size, minibatch_size, device)
+        self.ratios = torch.empty(members, *self.ratios.shape, device=device)
+        self.log_ratios = torch.empty_like(self.ratios)
+        self.logged = torch.empty(members, *self.logged.shape, device=device)
+
+    def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
+        self.ratios[:, epoch, part], self.log_ratios[:, epoch, part] = ratio.detach(), log_ratio.detach()
+        self.logged[:, self.minibatches] = torch.stack([logged[name] for name in ppo_clip.LOGGED], dim=1)
+        self.minibatches += 1
+
+    def member_summary(self, i: int, clip_range: float, continuous: bool) -> dict:
+        """Member i's UpdateStatistics.summary, over its row of each tensor."""
+        member = copy.copy(self)
+        member.ratios, member.log_ratios, member.logged = self.ratios[i], self.log_ratios[i], self.logged[i]
+        return ppo_clip.UpdateStatistics.summary(member, clip_range, continuous)
+
+
 def member_columns(tensor: torch.Tensor, members: int) -> torch.Tensor:
     """(num_steps, N·num_envs, ...) → (N, num_steps·num_envs, ...): each member's samples in its single run's order."""
     steps, columns = tensor.shape[:2]
@@ -188,6 +225,8 @@ class Population:
             probe = members[0].agent(envs.obs_to_tensor(space.single_observation_space.sample()[None], device))[0]
         self.distribution_class = type(probe)
         self.loss = vmap(self.stacked.member_loss, in_dims=(0,) * 8 + (None, None))
+        if args.compile:  # the vmapped loss compiled for its fixed shapes; ε_t is a tensor input, not a constant
+            self.loss = torch.compile(self.loss, dynamic=False)
 
     # ---- Adam's state, stacked from and copied to each member's own Adam (the checkpoints hold those) ----
 
@@ -248,20 +287,22 @@ class Population:
                 buffer.logprobs[step] = dist.log_prob(actions).flatten()
                 buffer.values[step] = values.flatten()
             final_obs, truncated_columns = next_obs.clone(), []
+            member_actions = envs.env_actions(actions, members[0].vec_env.single_action_space)
+            observations, rewards, dones = [], [], []  # each member's, made tensors once for the population
             for i, member in enumerate(members):
                 member.global_step += args.num_envs
-                obs, rewards, terminations, truncations, infos = member.vec_env.step(
-                    envs.env_actions(actions[i], member.vec_env.single_action_space))
-                columns = slice(i * args.num_envs, (i + 1) * args.num_envs)
-                buffer.rewards[step, columns] = torch.as_tensor(rewards, dtype=torch.float32, device=self.device)
-                buffer.dones[step, columns] = torch.as_tensor(terminations | truncations, dtype=torch.float32,
-                                                              device=self.device)
+                obs, member_rewards, terminations, truncations, infos = member.vec_env.step(member_actions[i])
+                observations.append(obs)
+                rewards.append(member_rewards)
+                dones.append(terminations | truncations)
                 truncated = np.flatnonzero(truncations & ~terminations)  # a termination wins when both are set
                 if args.truncation_bootstrap and len(truncated):
                     final_obs[i, truncated] = envs.obs_to_tensor(np.stack(infos["final_obs"][truncated]), self.device)
                     truncated_columns += list(i * args.num_envs + truncated)
                 episodes[i] += [(member.global_step, ret, length) for _, ret, length in envs.finished_episodes(infos)]
-                next_obs[i] = envs.obs_to_tensor(obs, self.device)
+            buffer.rewards[step] = torch.as_tensor(np.concatenate(rewards), dtype=torch.float32, device=self.device)
+            buffer.dones[step] = torch.as_tensor(np.concatenate(dones), dtype=torch.float32, device=self.device)
+            next_obs = envs.obs_to_tensor(np.stack(observations), self.device)
             if truncated_columns:  # V(final obs) of the truncated episodes, for their bootstrap
                 with torch.inference_mode():
                     final_values = self.stacked(final_obs, self.distribution_class)[1].flatten()
@@ -282,8 +323,7 @@ class Population:
         samples = [member_columns(tensor, n) for tensor in (buffer.obs, buffer.actions, buffer.logprobs,
                                                             advantages, returns)]
         batch_size, minibatch_size = samples[0].shape[1], args.minibatch_size
-        statistics = [ppo_clip.UpdateStatistics(args.update_epochs, batch_size, minibatch_size, self.device)
-                      for _ in self.members]
+        statistics = StackedStatistics(n, args.update_epochs, batch_size, minibatch_size, self.device)
         rows = torch.arange(n, device=self.device).unsqueeze(1)
         for epoch in range(args.update_epochs):
             permutations = torch.stack([torch.randperm(batch_size, generator=member.generator, device=self.device)
@@ -294,16 +334,13 @@ class Population:
                 loss, ratio, log_ratio, logged = self.loss(self.stacked.params, self.stacked.buffers,
                                                            *(tensor[:, part] for tensor in shuffled), clip_ranges,
                                                            args.vf_coef, args.ent_coef)
-                self.optimizer.zero_grad()
+                self.optimizer.zero_grad(set_to_none=False)  # flat.grad stays the buffer the leaves' views share
                 loss.sum().backward()  # member i's loss depends on its own parameters only: its own gradients
                 clip_grad_norms_(self.stacked.flat, args.max_grad_norm)
                 self.optimizer.step()
-                for i, member_statistics in enumerate(statistics):
-                    member_statistics.add(epoch, part, ratio[i], log_ratio[i],
-                                          {name: value[i] for name, value in logged.items()})
+                statistics.add(epoch, part, ratio, log_ratio, logged)
         continuous = self.distribution_class is ppo_clip.DiagGaussian
-        return [member_statistics.summary(float(clip_ranges[i]), continuous)
-                for i, member_statistics in enumerate(statistics)]
+        return [statistics.member_summary(i, float(clip_ranges[i]), continuous) for i in range(n)]
 
     # ---- the training loop ----
 
@@ -432,8 +469,6 @@ def check_members(settings: list[ppo_clip.Args]) -> None:
                               "(--pixels, CarRacing) run as single runs")
     if args.vector_env != "sync":
         raise runs.UsageError("--vector-env: a population steps its members' envs in this process (sync)")
-    if args.compile:
-        raise runs.UsageError("--compile is for single runs: a population's update is vmapped, not compiled")
 
 
 def make_member(args: ppo_clip.Args, run_dir: Path, checkpoint: dict | None, device: torch.device) -> Member:

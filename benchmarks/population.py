@@ -8,8 +8,9 @@ For one task at its study settings, the same few iterations: a population of eac
 each, and --singles single runs (ppo_clip.py), one process each, one after another. Every process has one torch
 thread; the time is the training time its runs record (summary.json's train_seconds: from the first reset to the
 last checkpoint), so imports and evaluation are left out. Runs per core-hour: 3600 · N / the population's seconds,
-and 3600 / the mean seconds of a single run. With --compile the single runs use --compile (a population's update
-is vmapped, not compiled).
+and 3600 / the mean seconds of a single run. With --compile both sides use --compile (the single runs' loss and the
+populations' vmapped loss through torch.compile); the compile time is in the training time, so give the runs
+iterations enough for it to be small beside them.
 
 For the largest population the time is split where it goes: the env steps (each member's vector env), the
 rollout's inference (the vmapped ActorCritic and the members' sampling), the update's loss and backward pass, the
@@ -61,7 +62,7 @@ def timed(owner, name: str, totals: dict, piece: str) -> None:
     setattr(owner, name, wrapper)
 
 
-def measure_population(task: str, iterations: int, size: int, backend: str) -> dict:
+def measure_population(task: str, iterations: int, size: int, backend: str, compile_loss: bool) -> dict:
     """One population of `size` members in this process, with the time of each piece (PIECES)."""
     import gymnasium
     import torch
@@ -86,7 +87,7 @@ def measure_population(task: str, iterations: int, size: int, backend: str) -> d
     flags, steps = settings(task, iterations, backend)
     with tempfile.TemporaryDirectory() as out:
         code = population.main([*flags, "--members", ",".join(f"constant:{seed}" for seed in range(1, size + 1)),
-                                "--out", out])
+                                "--out", out, *(["--compile"] if compile_loss else [])])
         if code:
             raise SystemExit(f"population.py exited with {code}")
         seconds = json.loads(next(Path(out).glob("*/summary.json")).read_text())["train_seconds"]
@@ -151,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--iterations", type=int, default=5, help="iterations of every run (default 5)")
     parser.add_argument("--sizes", default="1,5,25", help="population sizes (default 1,5,25)")
     parser.add_argument("--singles", type=int, default=3, help="single runs timed (default 3)")
-    parser.add_argument("--compile", action="store_true", help="the single runs with --compile")
+    parser.add_argument("--compile", action="store_true", help="single runs and populations with --compile")
     parser.add_argument("--env-backend", default="gymnasium", choices=("gymnasium", "envpool"))
     parser.add_argument("--json", type=Path, help="also write the measurements here")
     parser.add_argument("--measure", type=int, help=argparse.SUPPRESS)  # one population, in this process
@@ -166,13 +167,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--sizes: every population size must be at least 1")
     settings(args.task, args.iterations, args.env_backend)  # a bad task: one line
     if args.measure:
-        print(json.dumps(measure_population(args.task, args.iterations, args.measure, args.env_backend)))
+        print(json.dumps(measure_population(args.task, args.iterations, args.measure, args.env_backend,
+                                            args.compile)))
         return 0
     populations = []
     for size in sorted(sizes):
         result = subprocess.run([sys.executable, __file__, "--task", args.task, "--iterations", str(args.iterations),
-                                 "--env-backend", args.env_backend, "--measure", str(size)], capture_output=True,
-                                text=True)
+                                 "--env-backend", args.env_backend, "--measure", str(size),
+                                 *(["--compile"] if args.compile else [])], capture_output=True, text=True)
         if result.returncode:
             raise SystemExit(result.stderr.strip().splitlines()[-1])
         populations.append(json.loads(result.stdout.strip().splitlines()[-1]))
@@ -180,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                for seed in range(1, args.singles + 1)]
     print(report(args.task, populations, singles, args.env_backend))
     if args.json:
-        args.json.write_text(json.dumps({"task": args.task, "env_backend": args.env_backend,
+        args.json.write_text(json.dumps({"task": args.task, "env_backend": args.env_backend, "compile": args.compile,
                                          "populations": populations, "singles": singles}, indent=2))
     return 0
 

@@ -246,7 +246,7 @@ def test_runs_per_process_packs_only_runs_that_have_not_started(tmp_path, capsys
     assert {(words[words.index("--env-id") + 1], words[-1]) for words in singles if "CartPole-v1" in words} == {
         ("CartPole-v1", "--resume"), ("CartPole-v1", "--overwrite")}  # the runs that have started, alone
     assert sum("CarRacing-v3" in words for words in singles) == 8  # pixels: one process per run
-    assert all("--compile" in words for words in singles) and not any("--compile" in words for words in populations)
+    assert all("--compile" in words for words in singles + populations)
     members = [words[words.index("--members") + 1] for words in populations]
     assert members == ["constant:4,zshape:1", "zshape:2,zshape:3,zshape:4"]  # even sizes, at most 3
     assert all(words[words.index("--out") + 1] == str(out) and words[-1] != "--resume" for words in populations)

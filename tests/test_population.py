@@ -34,6 +34,7 @@ def member_args(env_id, seed, clip_schedule="constant", **settings):
 
 @pytest.mark.parametrize("env_id, settings", [
     ("CartPole-v1", {}),
+    ("CartPole-v1", {"compile": True}),  # the vmapped loss through torch.compile
     ("Pendulum-v1", {"num_steps": 64, "minibatch_size": 128, "update_epochs": 3}),
     ("HopperBulletEnv-v0", {"num_envs": 2, "num_steps": 64, "minibatch_size": 32, "update_epochs": 2}),  # gSDE
 ])
@@ -150,7 +151,6 @@ def start_population(*args):
     (["--clip-schedules", "cosine"], "--clip-schedules: unknown strategy 'cosine'"),
     (["--seed", "3"], "--seed is not for a population"),
     (["--env-id", "CarRacing-v3"], "a population trains vector observations"),
-    (["--compile"], "--compile is for single runs"),
     (["--vector-env", "async"], "--vector-env: a population steps"),
     (["--env-id", "NoSuchEnv-v0"], "--env-id 'NoSuchEnv-v0' is not a registered gymnasium environment"),
 ])
