@@ -13,6 +13,7 @@ against EnvPool, is benchmarks/population.py's --env-backend.
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 import time
@@ -48,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
                         "envs.ENVPOOL_TASKS)")
     parser.add_argument("--steps", type=int, default=2000, help="steps of each env per measurement (default 2000)")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--json", type=Path, help="also write the measurements here")
     args = parser.parse_args(argv)
     tasks = args.tasks.split(",")
     if unknown := [task for task in tasks if task not in envs.ENVPOOL_TASKS]:
@@ -56,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.steps < 1 or args.repeats < 1:
         parser.error("--steps and --repeats must be at least 1")
     print(f"{'task':<16} {'envs':>5} {'gymnasium':>12} {'EnvPool':>12} {'ratio':>8}")
+    rows = []
     for task in tasks:
         task_envs = envs.task_settings(task).get("num_envs", ppo_clip.Args.num_envs)
         for count in (1, 25 * task_envs):
@@ -66,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
                     measured[backend].append(steps_per_second(task, backend, count, steps))
             gym_sps, pool_sps = (statistics.median(measured[b]) for b in ("gymnasium", "envpool"))
             print(f"{task:<16} {count:>5} {gym_sps:>12,.0f} {pool_sps:>12,.0f} {pool_sps / gym_sps:>7.2f}×")
+            rows.append({"task": task, "num_envs": count, "steps": steps, "gymnasium": gym_sps, "envpool": pool_sps})
+    if args.json:
+        args.json.write_text(json.dumps({"repeats": args.repeats, "rows": rows}, indent=2))
     return 0
 
 

@@ -106,7 +106,7 @@ def single_seconds(task: str, iterations: int, seed: int, compile_loss: bool, ba
         return json.loads((Path(out) / "summary.json").read_text())["train_seconds"]
 
 
-def report(task: str, populations: list[dict], singles: list[float], backend: str) -> str:
+def report(task: str, populations: list[dict], singles: list[float], single_env: float, backend: str) -> str:
     single = sum(singles) / len(singles)
     lines = [f"{task} on {backend}'s envs, {populations[0]['steps']:,} steps a run; single run: {single:.1f} s "
              f"({3600 / single:.0f} runs per core-hour, mean of {len(singles)})",
@@ -120,7 +120,7 @@ def report(task: str, populations: list[dict], singles: list[float], backend: st
         f"{piece} {seconds / largest['size']:.2f} s ({seconds / largest['seconds']:.0%})"
         for piece, seconds in largest["pieces"].items()))
     outside = largest["seconds"] - largest["pieces"]["env steps"]
-    single_outside = single - single_env_seconds(task, populations[0]["steps"], backend)
+    single_outside = single - single_env
     lines.append(f"outside env steps: {outside / largest['size']:.2f} s per run against {single_outside:.2f} s for a "
                  f"single run: {single_outside * largest['size'] / outside:.2f}×")
     return "\n".join(lines)
@@ -180,10 +180,12 @@ def main(argv: list[str] | None = None) -> int:
         populations.append(json.loads(result.stdout.strip().splitlines()[-1]))
     singles = [single_seconds(args.task, args.iterations, seed, args.compile, args.env_backend)
                for seed in range(1, args.singles + 1)]
-    print(report(args.task, populations, singles, args.env_backend))
+    single_env = single_env_seconds(args.task, populations[0]["steps"], args.env_backend)
+    print(report(args.task, populations, singles, single_env, args.env_backend))
     if args.json:
         args.json.write_text(json.dumps({"task": args.task, "env_backend": args.env_backend, "compile": args.compile,
-                                         "populations": populations, "singles": singles}, indent=2))
+                                         "iterations": args.iterations, "populations": populations,
+                                         "singles": singles, "single_env_seconds": single_env}, indent=2))
     return 0
 
 
