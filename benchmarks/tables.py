@@ -56,18 +56,26 @@ def population_table(measurements: list[dict]) -> str:
     rows = population_rows(measurements)
     sizes = sorted({size for row in rows for size in row["ratios"]})
     largest = max(row["largest"] for row in rows)
-    pieces = list(rows[0]["shares"])
     header = (["task", "envs", "steps a run", "single run"] + [f"N = {size}" for size in sizes]
-              + [f"N = {largest}, outside env steps", f"N = {largest} against gymnasium's single runs"]
-              + [f"N = {largest}: {piece}" for piece in pieces])
+              + [f"N = {largest}, outside env steps", f"N = {largest} against gymnasium's single runs"])
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
         cells = [row["task"], row["backend"], f"{row['steps']:,}", f"{row['single']:.1f} s"]
         cells += [f"{row['ratios'][size]:.2f}×" if size in row["ratios"] else "—" for size in sizes]
         cells += [f"{row['outside']:.2f}×",
                   f"{row['against_gymnasium']:.2f}×" if row["against_gymnasium"] is not None else "—"]
-        cells += [f"{row['shares'][piece]:.0%}" for piece in pieces]
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def population_time_table(measurements: list[dict]) -> str:
+    """Where the largest population's time goes, as shares of it."""
+    rows = population_rows(measurements)
+    pieces = list(rows[0]["shares"])
+    lines = ["| task | envs | N | " + " | ".join(pieces) + " |", "|" + "---|" * (3 + len(pieces))]
+    for row in rows:
+        lines.append(f"| {row['task']} | {row['backend']} | {row['largest']} | "
+                     + " | ".join(f"{row['shares'][piece]:.0%}" for piece in pieces) + " |")
     return "\n".join(lines)
 
 
@@ -86,6 +94,7 @@ def tables(measurements: Path = MEASUREMENTS) -> dict[str, str]:
     populations = [json.loads(path.read_text()) for path in sorted((measurements / "population").glob("*.json"))]
     if populations:
         made["population"] = population_table(populations)
+        made["population-time"] = population_time_table(populations)
     if (measurements / "env_backends.json").exists():
         made["env-backends"] = env_backends_table(json.loads((measurements / "env_backends.json").read_text()))
     return made

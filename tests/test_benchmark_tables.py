@@ -31,8 +31,11 @@ def test_population_ratios_are_runs_per_core_hour_against_single_runs():
     assert rows[1]["against_gymnasium"] == pytest.approx(5 * 11.0 / 10.0)  # gymnasium's mean single run
     assert rows[0]["shares"]["env steps"] == pytest.approx(0.4)
     table = tables.population_table([gym, pool]).splitlines()
-    assert table[2].startswith("| Pendulum-v1 | gymnasium | 1,000 | 11.0 s | 1.00× | 2.75× | 4.17× | — | 40% |")
-    assert table[3].startswith("| Pendulum-v1 | envpool | 1,000 | 20.0 s | — | 10.00× | 10.00× | 5.50× | 20% |")
+    assert table[2] == "| Pendulum-v1 | gymnasium | 1,000 | 11.0 s | 1.00× | 2.75× | 4.17× | — |"
+    assert table[3] == "| Pendulum-v1 | envpool | 1,000 | 20.0 s | — | 10.00× | 10.00× | 5.50× |"
+    shares = tables.population_time_table([gym, pool]).splitlines()
+    assert shares[0] == "| task | envs | N | env steps | rollout inference | loss and backward | Adam | the rest |"
+    assert shares[2] == "| Pendulum-v1 | gymnasium | 5 | 40% | 5% | 10% | 2% | 42% |"
 
 
 def test_a_block_without_its_measurement_is_an_error_and_others_are_filled():
