@@ -109,3 +109,13 @@ def test_env_backends_benchmark_steps_both_backends(tmp_path):
     rows = [line.split() for line in process.stdout.splitlines()[1:]]
     assert [row[:2] for row in rows] == [["CartPole-v1", "1"], ["CartPole-v1", "200"]]  # 1 env, 25 × n_envs
     assert all(float(row[2].replace(",", "")) > 0 and row[4].endswith("×") for row in rows)
+
+
+def test_carracing_frames_figure_shows_both_backends(tmp_path):
+    pytest.importorskip("envpool")
+    out = tmp_path / "frames.png"
+    process = subprocess.run([sys.executable, "benchmarks/carracing_frames.py", "--steps", "5", "--out", str(out)],
+                             cwd=ROOT, capture_output=True, text=True)
+    assert process.returncode == 0, process.stderr[-3000:]
+    assert out.read_bytes().startswith(b"\x89PNG")
+    assert [line.split(":")[0] for line in process.stdout.splitlines()[:2]] == ["gymnasium 1.4", "EnvPool 1.2.5"]
