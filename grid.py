@@ -12,6 +12,7 @@ hours after it was submitted, continues whatever its directory holds by then.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import itertools
 import json
@@ -37,12 +38,7 @@ except ImportError as error:  # run_all.sh's one-line error, not a traceback, fo
     sys.exit(2)
 
 HERE = Path(__file__).absolute().parent  # not resolved: the commands name the directory as run_all.sh was given it
-SWITCHES = {"-h": "help", "--help": "help", "--dry-run": "dry_run", "--compile": "compile",
-            "--no-truncation-bootstrap": "no_bootstrap", "--wait": "wait"}
-VALUE_FLAGS = ("--envs", "--schedules", "--seeds", "--jobs", "--launcher", "--timesteps-scale", "--out", "--python",
-               "--runs-per-process", "--env-backend", "--settings", "--partition", "--time", "--account",
-               "--sbatch-args")
-SBATCH_FLAGS = ("--partition", "--time", "--account")  # passed on to sbatch as FLAG=VALUE
+DEFAULT_OUT = "runs/paper"  # with --timesteps-scale F: runs/paper-scaleF
 NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
 
 
@@ -54,42 +50,87 @@ def cores() -> int:
     return len(os.sched_getaffinity(0))
 
 
-def usage() -> str:
-    allowed, strategies = ", ".join(envs.study_tasks(extensions=True)), ", ".join(schedules.SCHEDULES)
-    return f"""usage: bash run_all.sh [options]
+class OptionParser(argparse.ArgumentParser):
+    """argparse with run_all.sh's errors: each a UsageError of one line, in the words run_all.sh has always used."""
 
-  --envs LIST            comma list of tasks (default: the study's nine; the MuJoCo tasks, which extend the study,
-                         run only when named); allowed: {allowed}
-  --schedules LIST       comma list of strategies (default: all five): {strategies}
-  --seeds LIST           comma list of seeds, non-negative integers (default: 1,2,3,4,5)
-  --jobs N               runs in parallel; with slurm, the array's throttle (default: number of cores, {cores()})
-  --launcher local|slurm run here, or submit one Slurm job array (one run per task, 1 CPU each) (default: local)
-  --timesteps-scale F    multiply every task's budget by F > 0 (default: 1)
-  --out DIR              where the runs go (default: runs/paper; with --timesteps-scale F: runs/paper-scaleF)
-  --dry-run              print one 'python ppo_clip.py ...' command per run to be made, and run nothing
-  --no-truncation-bootstrap
-                         run as the study's Stable-Baselines3 (< 1.4.0) did: a time limit ends an episode like a
-                         termination (no bootstrap from V(final observation)); the runs go to
-                         OUT/ENV__SCHEDULE__SEED__no-truncation-bootstrap
-  --compile              pass --compile to every run: torch.compile the loss, for faster gradient steps on the MLP
-                         tasks after a compilation per run (worth it for the 1e6 and 2e6 step budgets:
-                         benchmarks/README.md)
-  --env-backend gymnasium|envpool
-                         the runs' envs (default: gymnasium); envpool: EnvPool's, for the tasks it runs
-                         ({", ".join(envs.ENVPOOL_TASKS)}), in OUT/ENV__SCHEDULE__SEED__envpool
-  --settings NAME        the tasks' settings: study (the default) or {", ".join(envs.NAMED_SETTINGS)}, for the tasks
-                         they cover (python ppo_clip.py --help lists them), in OUT/ENV__SCHEDULE__SEED__NAME
-  --runs-per-process N   train up to N runs of a task that have not started in one process (population.py): each
-                         is the run it would be alone, for a fraction of the core-hours; 1 (the default): one
-                         process per run. Interrupted runs resume as they were made, and pixel tasks
-                         (CarRacing) always run one per process
-  --python PATH          the Python to run with (default: $PYTHON, or python3 from PATH)
- slurm only:
-  --partition P, --time T, --account A
-                         passed to sbatch as --partition, --time, --account
-  --sbatch-args "ARGS"   further sbatch flags, e.g. "--qos=low --mem-per-cpu=4G"
-  --wait                 wait for the array to finish, then make the report here; without it, the report is a
-                         Slurm job that starts once every task of the array has ended"""
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.flags, self.value_flags = set(), set()  # every option, and those that take a value
+
+    def add_argument(self, *flags, **kwargs):
+        action = super().add_argument(*flags, **kwargs)
+        self.note(action)
+        return action
+
+    def note(self, action: argparse.Action) -> None:
+        self.flags.update(action.option_strings)
+        if action.nargs != 0:
+            self.value_flags.update(action.option_strings)
+
+    def error(self, message: str):
+        raise UsageError(message)
+
+
+class SbatchFlag(argparse.Action):
+    """--partition, --time and --account go to sbatch as FLAG=VALUE, --sbatch-args as its words, in the order given."""
+
+    def __call__(self, parser, namespace, value, option_string=None):
+        words = value.split() if option_string == "--sbatch-args" else [f"{option_string}={value}"]
+        namespace.sbatch = [*namespace.sbatch, *words]
+
+
+def option_parser() -> OptionParser:
+    """Every run_all.sh option, its default and its help, once."""
+    allowed, strategies = ", ".join(envs.study_tasks(extensions=True)), ", ".join(schedules.SCHEDULES)
+    parser = OptionParser(prog="bash run_all.sh", add_help=False, allow_abbrev=False,
+                          formatter_class=argparse.RawDescriptionHelpFormatter)
+    add = parser.add_argument
+    add("-h", "--help", action="store_true", help="show this help and exit")
+    add("--envs", metavar="LIST", default=",".join(envs.study_tasks()),
+        help="comma list of tasks (default: the study's nine; the MuJoCo tasks, which extend the study, run only when "
+             f"named); allowed: {allowed}")
+    add("--schedules", metavar="LIST", default=",".join(schedules.SCHEDULES),
+        help=f"comma list of strategies (default: all five): {strategies}")
+    add("--seeds", metavar="LIST", default="1,2,3,4,5",
+        help="comma list of seeds, non-negative integers (default: %(default)s)")
+    add("--jobs", metavar="N", default=str(cores()),
+        help="runs in parallel; with slurm, the array's throttle (default: number of cores, %(default)s)")
+    add("--launcher", metavar="local|slurm", default="local",
+        help="run here, or submit one Slurm job array (one run per task, 1 CPU each) (default: %(default)s)")
+    add("--timesteps-scale", metavar="F", default="1", help="multiply every task's budget by F > 0 (default: 1)")
+    add("--out", metavar="DIR", help=f"where the runs go (default: {DEFAULT_OUT}; with --timesteps-scale F: "
+                                     f"{DEFAULT_OUT}-scaleF)")
+    add("--dry-run", action="store_true", help="print one 'python ppo_clip.py ...' command per run to be made, and "
+                                               "run nothing")
+    add("--no-truncation-bootstrap", dest="no_bootstrap", action="store_true",
+        help="run as the study's Stable-Baselines3 (< 1.4.0) did: a time limit ends an episode like a termination "
+             "(no bootstrap from V(final observation)); the runs go to "
+             "OUT/ENV__SCHEDULE__SEED__no-truncation-bootstrap")
+    add("--compile", action="store_true",
+        help="pass --compile to every run: torch.compile the loss, for faster gradient steps on the MLP tasks after a "
+             "compilation per run (worth it for the 1e6 and 2e6 step budgets: benchmarks/README.md)")
+    add("--env-backend", metavar="gymnasium|envpool", default="gymnasium",
+        help="the runs' envs (default: %(default)s); envpool: EnvPool's, for the tasks it runs "
+             f"({', '.join(envs.ENVPOOL_TASKS)}), in OUT/ENV__SCHEDULE__SEED__envpool")
+    add("--settings", metavar="NAME", default="study",
+        help=f"the tasks' settings: study (the default) or {', '.join(envs.NAMED_SETTINGS)}, for the tasks they cover "
+             "(python ppo_clip.py --help lists them), in OUT/ENV__SCHEDULE__SEED__NAME")
+    add("--runs-per-process", metavar="N", default="1",
+        help="train up to N runs of a task that have not started in one process (population.py): each is the run it "
+             "would be alone, for a fraction of the core-hours; 1 (the default): one process per run. Interrupted "
+             "runs resume as they were made, and pixel tasks (CarRacing) always run one per process")
+    add("--python", metavar="PATH", help="the Python to run with (default: $PYTHON, or python3 from PATH)")
+    slurm = parser.add_argument_group("slurm only")
+    for action in (
+            slurm.add_argument("--partition", "--time", "--account", action=SbatchFlag, dest="sbatch", default=[],
+                               metavar="VALUE", help="passed to sbatch as --partition, --time, --account"),
+            slurm.add_argument("--sbatch-args", action=SbatchFlag, dest="sbatch", metavar='"ARGS"',
+                               help='further sbatch flags, e.g. "--qos=low --mem-per-cpu=4G"'),
+            slurm.add_argument("--wait", action="store_true", help="wait for the array to finish, then make the "
+                               "report here; without it, the report is a Slurm job that starts once every task of "
+                               "the array has ended")):
+        parser.note(action)
+    return parser
 
 
 @dataclasses.dataclass
@@ -114,26 +155,25 @@ class Grid:
 
 
 def parse(argv: list[str]) -> dict:
-    """run_all.sh's options as given: strings, and True for the switches."""
-    given = {"sbatch": []}
-    argv = list(argv)
+    """run_all.sh's options: strings, True for the switches, and sbatch's flags. A value flag takes the next word as
+    its value whatever it starts with (an --sbatch-args of "--qos=low"); --flag=value is not an option (run_all.sh
+    reads --python before grid.py does, as two words)."""
+    parser = option_parser()
+    words, argv = [], list(argv)
     while argv:
-        option = argv.pop(0)
-        if option in SWITCHES:
-            given[SWITCHES[option]] = True
-            continue
-        if option not in VALUE_FLAGS:
-            raise UsageError(f"unknown option '{option}' (see --help)")
-        if not argv:
-            raise UsageError(f"{option} needs a value")
-        value = argv.pop(0)
-        if option in SBATCH_FLAGS:
-            given["sbatch"].append(f"{option}={value}")
-        elif option == "--sbatch-args":
-            given["sbatch"] += value.split()
-        else:
-            given[option[2:].replace("-", "_")] = value
-    return given
+        word = argv.pop(0)
+        if word not in parser.flags:
+            raise UsageError(f"unknown option '{word}' (see --help)")
+        if word in parser.value_flags:
+            if not argv:
+                raise UsageError(f"{word} needs a value")
+            word = f"{word}={argv.pop(0)}"  # argparse's own spelling of "this is the value"
+        words.append(word)
+    return vars(parser.parse_args(words))
+
+
+def usage() -> str:
+    return option_parser().format_help().rstrip()
 
 
 def listed(flag: str, value: str, hint: str) -> list[str]:
@@ -156,9 +196,9 @@ def check(given: dict) -> Grid:
     (--python is run_all.sh's: it has started this Python with it, so sys.executable is that Python.)"""
     all_envs, all_schedules = envs.study_tasks(extensions=True), list(schedules.SCHEDULES)
     allowed_envs, allowed_schedules = ", ".join(all_envs), ", ".join(all_schedules)
-    env_ids = listed("--envs", given.get("envs", ",".join(envs.study_tasks())), f"allowed: {allowed_envs}")
-    strategies = listed("--schedules", given.get("schedules", ",".join(all_schedules)), f"allowed: {allowed_schedules}")
-    seeds = listed("--seeds", given.get("seeds", "1,2,3,4,5"), "give non-negative integers such as 1,2,3")
+    env_ids = listed("--envs", given["envs"], f"allowed: {allowed_envs}")
+    strategies = listed("--schedules", given["schedules"], f"allowed: {allowed_schedules}")
+    seeds = listed("--seeds", given["seeds"], "give non-negative integers such as 1,2,3")
     for env_id in env_ids:
         if env_id not in all_envs:
             raise UsageError(f"--envs: unknown task '{env_id}'; allowed: {allowed_envs}")
@@ -171,10 +211,10 @@ def check(given: dict) -> Grid:
     no_repeats("--envs", env_ids)
     no_repeats("--schedules", strategies)
     no_repeats("--seeds", seeds, key=int)  # 1 and 01 are one run directory
-    env_backend = given.get("env_backend", "gymnasium")
+    env_backend = given["env_backend"]
     if env_backend not in ("gymnasium", "envpool"):
         raise UsageError(f"--env-backend: '{env_backend}'; allowed: gymnasium, envpool")
-    named = given.get("settings", "study")
+    named = given["settings"]
     if named not in ("study", *envs.NAMED_SETTINGS):
         raise UsageError(f"--settings: '{named}'; allowed: study, {', '.join(envs.NAMED_SETTINGS)}")
     for env_id, strategy in itertools.product(env_ids, strategies):  # as ppo_clip.py will check each run
@@ -184,28 +224,28 @@ def check(given: dict) -> Grid:
         except (ValueError, envs.MissingPackage) as error:
             raise UsageError(f"--envs {env_id} with --schedules {strategy}: ppo_clip.py would refuse its runs, with "
                              f"the task's settings: {error}") from None
-    jobs = given.get("jobs", str(cores()))
+    jobs = given["jobs"]
     if not re.fullmatch("[1-9][0-9]*", jobs):
         raise UsageError(f"--jobs: '{jobs}' is not a positive integer")
-    runs_per_process = given.get("runs_per_process", "1")
+    runs_per_process = given["runs_per_process"]
     if not re.fullmatch("[1-9][0-9]*", runs_per_process):
         raise UsageError(f"--runs-per-process: '{runs_per_process}' is not a positive integer")
-    launcher = given.get("launcher", "local")
+    launcher = given["launcher"]
     if launcher not in ("local", "slurm"):
         raise UsageError(f"--launcher: '{launcher}'; allowed: local, slurm")
-    scale = given.get("timesteps_scale", "1")
+    scale = given["timesteps_scale"]
     if not NUMBER.fullmatch(scale) or float(scale) <= 0:
         raise UsageError(f"--timesteps-scale: '{scale}' is not a number > 0")
-    if launcher == "local" and (given["sbatch"] or given.get("wait")):
+    if launcher == "local" and (given["sbatch"] or given["wait"]):
         raise UsageError("--partition, --time, --account, --sbatch-args and --wait need --launcher slurm")
-    if launcher == "slurm" and not given.get("dry_run") and shutil.which("sbatch") is None:
+    if launcher == "slurm" and not given["dry_run"] and shutil.which("sbatch") is None:
         raise UsageError("--launcher slurm: sbatch is not on PATH")
     # A quick look at a smaller scale must not pass for the study's runs. Absolute: a Slurm task may start elsewhere.
-    out = Path.cwd() / (given.get("out") or ("runs/paper" if scale == "1" else f"runs/paper-scale{scale}"))
+    out = Path.cwd() / (given["out"] or (DEFAULT_OUT if scale == "1" else f"{DEFAULT_OUT}-scale{scale}"))
     return Grid(env_ids=env_ids, schedules=strategies, seeds=[int(seed) for seed in seeds], out=out, scale=scale,
-                jobs=int(jobs), launcher=launcher, sbatch=given["sbatch"], dry_run=given.get("dry_run", False),
-                compile=given.get("compile", False), no_bootstrap=given.get("no_bootstrap", False),
-                wait=given.get("wait", False), runs_per_process=int(runs_per_process), env_backend=env_backend,
+                jobs=int(jobs), launcher=launcher, sbatch=given["sbatch"], dry_run=given["dry_run"],
+                compile=given["compile"], no_bootstrap=given["no_bootstrap"],
+                wait=given["wait"], runs_per_process=int(runs_per_process), env_backend=env_backend,
                 settings=named)
 
 
@@ -504,7 +544,7 @@ def main(argv: list[str]) -> int:
         return 2
     try:
         given = parse(argv[1:])
-        if given.get("help"):
+        if given["help"]:
             print(usage())
             return 0
         return make(check(given))

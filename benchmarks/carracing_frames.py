@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
              "EnvPool 1.2.5": envpool_frames(args.seed, args.steps)}
     figure, axes = plt.subplots(2, 2, figsize=(5.2, 5.6))
     for row, (name, (frames, rate)) in enumerate(shown.items()):
-        for column, (frame, when) in enumerate(zip(frames, ("after reset", f"after {args.steps} steps"))):
+        for column, (frame, when) in enumerate(zip(frames, ("after reset", f"after {args.steps} steps"), strict=True)):
             axes[row, column].imshow(frame, cmap="gray", vmin=0, vmax=255)
             axes[row, column].set_title(f"{name}, {when}", fontsize=8)
             axes[row, column].axis("off")

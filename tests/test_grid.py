@@ -97,6 +97,9 @@ def test_directories_in_the_way_stop_the_grid_before_it_starts(tmp_path, capsys)
     (["--envs", "CartPole-v1,Hopper-v5,CartPole-v1"], "--envs: 'CartPole-v1' is given twice"),
     (["--schedules", ""], "--schedules is empty; allowed: " + ", ".join(schedules.SCHEDULES)),
     (["--timesteps-scale", "1e"], "--timesteps-scale: '1e' is not a number > 0"),
+    (["--timesteps-scale", "-1"], "--timesteps-scale: '-1' is not a number > 0"),  # a value, not an option
+    (["--frobnicate"], "unknown option '--frobnicate' (see --help)"),
+    (["--env"], "unknown option '--env' (see --help)"),  # no abbreviations
     (["--wait"], "--partition, --time, --account, --sbatch-args and --wait need --launcher slurm"),
     (["--out"], "--out needs a value"),
     (["--out=x"], "unknown option '--out=x' (see --help)"),
@@ -134,10 +137,21 @@ def test_every_task_and_strategy_of_the_grid_is_a_run_that_ppo_clip_makes(tmp_pa
     assert len(made) == len(every_task) * len(schedules.SCHEDULES)
 
 
+def test_help_gives_every_option_with_its_default():
+    text = " ".join(grid.usage().split())  # wrapped to the terminal
+    assert text.startswith("usage: bash run_all.sh")
+    for flag in grid.option_parser().flags:
+        assert flag in text, flag
+    assert "(default: 1,2,3,4,5)" in text and f"(default: {grid.DEFAULT_OUT};" in text
+    assert grid.parse([])["seeds"] == "1,2,3,4,5" and grid.parse([])["out"] is None
+
+
 def test_slurm_options_go_to_sbatch(tmp_path):
     options = checked(tmp_path, "--launcher", "slurm", "--dry-run", "--partition", "cpu", "--sbatch-args",
                       " --qos=low  --mem-per-cpu=4G", "--time", "1:00:00", "--jobs", "7")
     assert options.sbatch == ["--partition=cpu", "--qos=low", "--mem-per-cpu=4G", "--time=1:00:00"]
+    leading_dash = checked(tmp_path, "--launcher", "slurm", "--dry-run", "--sbatch-args", "--qos=low")
+    assert leading_dash.sbatch == ["--qos=low"]  # the value of --sbatch-args, though it looks like an option
     assert options.jobs == 7 and options.launcher == "slurm"
 
 
