@@ -24,15 +24,18 @@ numbers agree with its single run's to float precision, not to the bit, and then
 models do (docs/runs.md). With --compile, the vmapped loss goes through torch.compile: several times faster on the small
 networks, and a member's numbers then depend on its population's size at float rounding too (the kernels are made
 for the population's shapes), as a --compile single run's differ from an uncompiled one's. A population trains
-vector observations (no --pixels) with the sync vector env.
+vector observations (no --pixels). With --vector-env async each member's envs run in worker processes of their own,
+as its single run's would, and all members' step at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import contextlib
 import copy
 import dataclasses
+import functools
 import sys
 import time
 import warnings
@@ -224,6 +227,10 @@ class Population:
         with torch.no_grad():
             probe = members[0].agent(envs.obs_to_tensor(space.single_observation_space.sample()[None], device))[0]
         self.distribution_class = type(probe)
+        # --vector-env async: each member's envs in worker processes of their own (its single run's AsyncVectorEnv),
+        # all members' stepped at once from threads, which wait on the workers' pipes without holding the GIL
+        self.step_threads = (concurrent.futures.ThreadPoolExecutor(len(members)) if args.vector_env == "async"
+                             else None)
         self.loss = vmap(self.stacked.member_loss, in_dims=(0,) * 8 + (None, None))
         if args.compile:  # the vmapped loss compiled for its fixed shapes; ε_t is a tensor input, not a constant
             self.loss = torch.compile(self.loss, dynamic=False)
@@ -289,9 +296,9 @@ class Population:
             final_obs, truncated_columns = next_obs.clone(), []
             member_actions = envs.env_actions(actions, members[0].vec_env.single_action_space)
             observations, rewards, dones = [], [], []  # each member's, made tensors once for the population
-            for i, member in enumerate(members):
+            for i, (member, stepped) in enumerate(zip(members, self.step_envs(member_actions), strict=True)):
                 member.global_step += args.num_envs
-                obs, member_rewards, terminations, truncations, infos = member.vec_env.step(member_actions[i])
+                obs, member_rewards, terminations, truncations, infos = stepped
                 observations.append(obs)
                 rewards.append(member_rewards)
                 dones.append(terminations | truncations)
@@ -312,6 +319,13 @@ class Population:
         for i, member in enumerate(members):
             member.next_obs = next_obs[i]
         return episodes
+
+    def step_envs(self, member_actions) -> list[tuple]:
+        """Each member's vector env stepped with its actions: one after another, or at once (--vector-env async)."""
+        steps = [functools.partial(member.vec_env.step, member_actions[i]) for i, member in enumerate(self.members)]
+        if self.step_threads is None:
+            return [step() for step in steps]
+        return list(self.step_threads.map(lambda step: step(), steps))
 
     # ---- update ----
 
@@ -467,8 +481,6 @@ def check_members(settings: list[ppo_clip.Args]) -> None:
     if args.pixels:
         raise runs.UsageError(f"--env-id {args.env_id}: a population trains vector observations; pixel tasks "
                               "(--pixels, CarRacing) run as single runs")
-    if args.vector_env != "sync":
-        raise runs.UsageError("--vector-env: a population steps its members' envs in this process (sync)")
 
 
 def make_member(args: ppo_clip.Args, run_dir: Path, checkpoint: dict | None, device: torch.device) -> Member:
@@ -481,7 +493,7 @@ def make_member(args: ppo_clip.Args, run_dir: Path, checkpoint: dict | None, dev
     torch.manual_seed(args.seed)
     generator = torch.Generator(device).manual_seed(args.seed)  # on the device that draws the samples
     run = runs.Run(args, run_dir, checkpoint, generator)
-    vec_env = envs.make_vec_env(args, args.num_envs, "sync", run.sub_envs)
+    vec_env = envs.make_vec_env(args, args.num_envs, args.vector_env, run.sub_envs)
     agent = ppo_clip.make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, device)
     if device.type == "cpu":  # the member's stream goes on from where its single run's would
         generator.set_state(torch.get_rng_state())
@@ -547,6 +559,8 @@ def main(argv: list[str] | None = None) -> int:
             member.run.sessions[-1].update(population=len(members),
                                            population_members=[other.run_dir.name for other in members])
         population = Population(members, device)
+        if population.step_threads is not None:
+            stack.callback(population.step_threads.shutdown)
         try:
             states = population.train()
         except KeyboardInterrupt:

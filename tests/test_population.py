@@ -104,6 +104,17 @@ def test_a_member_is_independent_of_the_others(task, tmp_path):
 
 
 @pytest.mark.slow
+def test_async_envs_train_each_member_as_sync_envs_do(tmp_path):
+    # --vector-env async: each member's envs in worker processes of their own, all stepped at once; the same episodes
+    # and updates as the sync envs stepped one member after another
+    for vector_env in ("sync", "async"):
+        assert train(*SMALL, "--num-envs", "2", "--minibatch-size", "64", "--clip-schedules", "constant,zshape",
+                     "--seeds", "1", "--vector-env", vector_env, "--out", tmp_path / vector_env) == 0
+    for name in ("CartPole-v1__constant__1/episodes.csv", "CartPole-v1__zshape__1/updates.csv"):
+        assert (tmp_path / "sync" / name).read_bytes() == (tmp_path / "async" / name).read_bytes(), name
+
+
+@pytest.mark.slow
 def test_each_member_is_a_run(tmp_path, cli):
     assert train(*SMALL[:-2], "--eval-episodes", "2", "--clip-schedules", "movavg", "--seeds", "1,2",
                  "--out", tmp_path) == 0
@@ -151,7 +162,6 @@ def start_population(*args):
     (["--clip-schedules", "cosine"], "--clip-schedules: unknown strategy 'cosine'"),
     (["--seed", "3"], "--seed is not for a population"),
     (["--env-id", "CarRacing-v3"], "a population trains vector observations"),
-    (["--vector-env", "async"], "--vector-env: a population steps"),
     (["--env-id", "NoSuchEnv-v0"], "--env-id 'NoSuchEnv-v0' is not a registered gymnasium environment"),
 ])
 def test_bad_input_is_one_line_and_writes_nothing(flags, message, tmp_path, capsys):
