@@ -59,9 +59,9 @@ def resolve(*argv):
 @pytest.fixture
 def figures(monkeypatch):
     """What report.py's figures show, by file name: each axes' title, legend labels and y tick labels."""
-    import report
+    from reporting import figures as drawing
 
-    shown, save = {}, report.save_figure
+    shown, save = {}, drawing.save_figure
 
     def record(figure, path):
         shown[path.name] = [{"title": ax.get_title(), "y": [label.get_text() for label in ax.get_yticklabels()],
@@ -69,7 +69,7 @@ def figures(monkeypatch):
                              if ax.get_legend() else []} for ax in figure.axes]
         return save(figure, path)
 
-    monkeypatch.setattr(report, "save_figure", record)
+    monkeypatch.setattr(drawing, "save_figure", record)
     return shown
 
 

@@ -13,7 +13,10 @@ from scipy import stats
 import envs
 import report
 from conftest import ROOT, make_run
+from reporting import figures as drawing
+from reporting import finished, statistics, tables
 from runs import NO_BOOTSTRAP_SUFFIX
+from schedules import SCHEDULES
 
 SEEDS = (1, 2, 3, 4, 5)
 # Metric II per seed is exactly LEVEL + offset; the offsets have mean 0, std 1.58 (ddof 1).
@@ -107,11 +110,11 @@ def test_welch_interval_is_scipys_welch_t_interval():
     vx, vy = x.var(ddof=1) / 4, y.var(ddof=1) / 5
     dof = (vx + vy) ** 2 / (vx ** 2 / 3 + vy ** 2 / 4)
     half = stats.t.ppf(0.975, dof) * np.sqrt(vx + vy)
-    low, high = report.welch_interval(x, y)
+    low, high = statistics.welch_interval(x, y)
     assert (low, high) == pytest.approx((x.mean() - y.mean() - half, x.mean() - y.mean() + half), rel=1e-12)
     interval = stats.ttest_ind(x, y, equal_var=False).confidence_interval(0.95)
     assert (low, high) == (interval.low, interval.high)
-    assert report.welch_interval(np.full(5, 500.0), np.full(5, 490.0)) == (10.0, 10.0)  # no spread on either side
+    assert statistics.welch_interval(np.full(5, 500.0), np.full(5, 490.0)) == (10.0, 10.0)  # no spread on either side
 
 
 def test_missing_and_incomplete_runs_are_named(report_dir, capsys):
@@ -150,9 +153,9 @@ def test_every_figure_is_written(tmp_path, figures):
 
 
 def test_learning_curve_points():
-    run = report.FinishedRun("CartPole-v1", "constant", 1, 100, np.array([10, 20, 30, 40]),
+    run = finished.FinishedRun("CartPole-v1", "constant", 1, 100, np.array([10, 20, 30, 40]),
                              np.array([1.0, 2.0, 3.0, 5.0]), None)
-    values = report.curve(run, np.array([0, 10, 25, 40, 100]), smooth=2)
+    values = drawing.curve(run, np.array([0, 10, 25, 40, 100]), smooth=2)
     assert np.isnan(values[0])
     assert values[1:].tolist() == [1.0, 1.5, 4.0, 4.0]
 
@@ -166,7 +169,7 @@ def test_metric_two_is_exactly_the_last_100_episodes(report_dir):
     _, out = report_dir
     rows = {row[0]: row[1:] for row in read_csv(out / "metric_II.csv")}
     assert rows["CartPole-v1"][0] == "100.0 ± 1.6"  # the last 10 alone would give 104.5
-    run = report.FinishedRun("CartPole-v1", "constant", 1, 100, np.arange(150),
+    run = finished.FinishedRun("CartPole-v1", "constant", 1, 100, np.arange(150),
                              np.array(synthetic_returns(100.0, 0.0)), None)
     assert run.metric_two == pytest.approx(100.0) and np.mean(run.returns[-10:]) == pytest.approx(104.5)
 
@@ -225,7 +228,7 @@ def test_the_headline_leaves_out_the_tasks_the_reference_lacks(tmp_path):
     ([1.0, 2.0, 3.0], (2.0 + 4.303 * np.sqrt(1 / 3 + 1) + 0.01, 99.0, 1, "episodes"), "↓"),  # prediction interval
 ])
 def test_agreement_rules(values, reference, mark):
-    assert report.agreement(np.array(values), reference) == mark
+    assert statistics.agreement(np.array(values), reference) == mark
 
 
 def test_variants_are_kept_apart(report_dir):
@@ -274,7 +277,7 @@ def test_improvement_probability_is_rliables():
 
     rng = np.random.default_rng(0)
     scores, baseline = rng.integers(0, 4, (5, 3)).astype(float), rng.integers(0, 4, (5, 3)).astype(float)  # ties
-    assert report.improvement_probability(scores, baseline) == pytest.approx(
+    assert statistics.improvement_probability(scores, baseline) == pytest.approx(
         metrics.probability_of_improvement(scores, baseline), abs=1e-12)
 
 
@@ -304,7 +307,7 @@ def test_compute_table_shows_the_machine_and_compilation(tmp_path):
 
 
 def test_step_labels():
-    assert [report.steps_label(v) for v in (0, 500, 50_000, 200_000, 1_000_000, 1_500_000)] == [
+    assert [drawing.steps_label(v) for v in (0, 500, 50_000, 200_000, 1_000_000, 1_500_000)] == [
         "0", "500", "50k", "200k", "1M", "1.5M"]
 
 
@@ -328,23 +331,23 @@ def test_movavg_clip_ranges_in_the_schedule_figure(tmp_path):
     for seed, clip_ranges in ((1, (0.2, 0.1)), (2, (0.2, 0.3))):
         make_run(tmp_path, "Acrobot-v1", "movavg", seed, [1.0] * 5, clip_ranges=clip_ranges, total=100)
     make_run(tmp_path, "Acrobot-v1", "linear", 1, [1.0] * 5, total=100)  # its ε follows from its class
-    runs, _ = report.load_runs(tmp_path)
-    used = report.used_clip_ranges(runs, np.array([0.5, 0.75, 1.0]))
+    runs, _ = finished.load_runs(tmp_path)
+    used = drawing.used_clip_ranges(runs, np.array([0.5, 0.75, 1.0]))
     assert list(used) == [("movavg", "Acrobot-v1")]
     assert np.allclose(used[("movavg", "Acrobot-v1")], [[0.2, 0.15, 0.1], [0.2, 0.25, 0.3]])
-    assert [report.follows_the_run(name) for name in ("constant", "linear", "exponential", "zshape", "movavg")] == [
+    assert [drawing.follows_the_run(name) for name in ("constant", "linear", "exponential", "zshape", "movavg")] == [
         False, False, False, False, True]
 
 
 def test_the_schedule_figure_draws_each_mujoco_task_at_its_own_clip_init(tmp_path, monkeypatch):
     # Walker2d-v5 and HalfCheetah-v5 start at ε0 = 0.1, a panel of their own, where zshape falls to its floor of 0.05.
     for env_id in envs.TASK_GROUPS["mujoco"]:
-        for schedule in report.SCHEDULES:
+        for schedule in SCHEDULES:
             make_run(tmp_path, env_id, schedule, 1, [1.0] * 5, summary=True,
                      config={"clip_init": envs.STUDY_SETTINGS[env_id]["clip_init"]})
     drawn = {}
-    monkeypatch.setattr(report, "save_figure", lambda figure, path: drawn.setdefault(path.name, figure))
-    report.schedule_figure(tmp_path / "schedules.png", report.load_runs(tmp_path)[0], "MuJoCo")
+    monkeypatch.setattr(drawing, "save_figure", lambda figure, path: drawn.setdefault(path.name, figure))
+    drawing.schedule_figure(tmp_path / "schedules.png", finished.load_runs(tmp_path)[0], "MuJoCo")
     low, high = drawn["schedules.png"].axes
     assert low.get_title() == "ε0 = 0.1: Walker2d-v5, HalfCheetah-v5" and high.get_title() == "ε0 = 0.2: Hopper-v5"
     curves = {line.get_label(): line.get_ydata() for line in low.get_lines()}
@@ -377,9 +380,10 @@ def test_a_reference_without_a_cell_shows_a_dash(report_dir, tmp_path):
 @pytest.mark.slow
 def test_probability_of_improvement_is_the_same_in_every_process():
     # rliable draws from numpy's global RNG: a report must not depend on what ran before it in the process.
-    script = ("import numpy as np, report; np.random.seed({}); cells = {{(e, s): np.arange(5.0) + (s == 'linear') * "
-              "np.array([3, -1, 2, 0, 1.5]) + i for i, e in enumerate(['a', 'b']) for s in ('constant', 'linear')}}; "
-              "print(report.probability_of_improvement(cells, ['a', 'b'], ['constant', 'linear']))")
+    script = ("import numpy as np; from reporting import statistics; np.random.seed({}); "
+              "cells = {{(e, s): np.arange(5.0) + (s == 'linear') * np.array([3, -1, 2, 0, 1.5]) + i "
+              "for i, e in enumerate(['a', 'b']) for s in ('constant', 'linear')}}; "
+              "print(statistics.probability_of_improvement(cells, ['a', 'b'], ['constant', 'linear']))")
     outputs = {subprocess.run([sys.executable, "-c", script.format(seed)], cwd=ROOT, capture_output=True, text=True,
                               check=True).stdout for seed in (1, 2)}
     assert len(outputs) == 1 and "linear" in outputs.pop()
@@ -454,8 +458,8 @@ def test_a_window_whose_mean_is_exactly_the_threshold_reaches_it(tmp_path):
         returns[-1] += -10_000 - returns.sum()
         if np.convolve(returns, np.ones(100) / 100, mode="valid")[0] < -100:
             break
-    run = report.FinishedRun("Acrobot-v1", "linear", 4, 10_000, np.arange(1, 101) * 10, returns, tmp_path)
-    assert report.reached_at(run, -100.0) == 1000  # the 100th episode's step
+    run = finished.FinishedRun("Acrobot-v1", "linear", 4, 10_000, np.arange(1, 101) * 10, returns, tmp_path)
+    assert tables.reached_at(run, -100.0) == 1000  # the 100th episode's step
 
 
 def test_best_counts_leave_out_tasks_where_a_strategy_has_not_run(tmp_path):

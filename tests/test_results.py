@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 import report
+import runs
 from conftest import ROOT
 
 RESULTS = ROOT / "results"
@@ -42,7 +43,7 @@ def test_every_committed_run_finished_and_was_evaluated(tmp_path):
     run_dirs = sorted(path.parent for path in copy.rglob("config.json"))
     assert len(run_dirs) >= 25
     for run_dir in run_dirs:
-        assert report.run_status(run_dir) == "finished", run_dir.name
+        assert runs.run_status(run_dir) == "finished", run_dir.name
         assert json.loads((run_dir / "eval.json").read_text())["episodes"] == 10, run_dir.name
         assert (run_dir / "updates.csv").exists(), run_dir.name
     assert sum(len(zlib.compress(path.read_bytes())) for path in copy.rglob("*") if path.is_file()) < CLONE_BUDGET

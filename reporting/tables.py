@@ -1,0 +1,337 @@
+"""The tables: each function writes its tables for one variant of the runs (NAME.md and NAME.csv) and returns their
+Markdown."""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+from scipy import stats
+
+from envs import TASK_GROUPS, MissingPackage, gymnasium_id, register
+from reporting.figures import improvement_figure
+from reporting.finished import (
+    BASELINE,
+    GAITS,
+    LAST_EPISODES,
+    METRICS,
+    MIN_SEEDS,
+    THRESHOLDS,
+    VARIANT_TITLES,
+    FinishedRun,
+    Reference,
+    ReportError,
+    ordered_tasks,
+    variant_parts,
+)
+from reporting.statistics import (
+    agreement,
+    how_made,
+    improvement_estimates,
+    improvement_probability,
+    mean_std,
+    per_cell,
+    probability_of_improvement,
+    tally,
+    welch_interval,
+)
+from schedules import SCHEDULES
+
+
+@dataclass
+class Variant:
+    """One time-limit variant's runs, and what every table function reads of them."""
+
+    runs: list[FinishedRun]
+    envs: list[str]  # its tasks, in the study's order
+    schedules: list[str]  # its strategies, in the registry's order
+    out: Path
+    suffix: str  # of its file names
+    title: str
+    references: list[Reference]
+    cells: dict = field(init=False)  # metric label → (task, strategy) → the metric of each seed
+
+    def __post_init__(self):
+        self.cells = {label: per_cell(self.runs, metric) for label, metric in METRICS.items()}
+        self.most_seeds = max(len(values) for values in self.cells["I"].values())
+
+    def seed_note(self, count: int) -> str:
+        """'n=COUNT' where the count is below the most, or too few for a mark; else ''."""
+        return f"n={count}" if count < max(self.most_seeds, MIN_SEEDS) else ""
+
+    def ours(self, values: np.ndarray, seed_note: bool = True) -> str:
+        """Mean ± std over seeds, with its seed note (unless `seed_note` is False: the caller gives it)."""
+        mean, std = mean_std(values)
+        cell = f"{mean:.1f} ± {std:.1f}" if len(values) > 1 else f"{mean:.1f}"
+        note = self.seed_note(len(values)) if seed_note else ""
+        return f"{cell} ({note})" if note else cell
+
+    def write(self, name: str, header: list[str], rows: list[list[str]], title: str, csv_rows=None) -> str:
+        """NAME.csv (`csv_rows`, else `rows`) and NAME.md, with the variant's suffix; returns the Markdown."""
+        path = self.out / f"{name}{self.suffix}"
+        with open(path.with_suffix(".csv"), "w", newline="") as file:
+            csv.writer(file).writerows(csv_rows or [header, *rows])
+        return write_markdown(path.with_suffix(".md"), header, rows, f"{title}; {self.title}")
+
+
+def write_markdown(path: Path, header: list[str], rows: list[list[str]], title: str) -> str:
+    markdown = "\n".join([f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+                          *("| " + " | ".join(row) + " |" for row in rows)])
+    path.write_text(markdown + "\n")
+    return markdown
+
+
+def metric_tables(variant: Variant) -> list[str]:
+    sections = []
+    for label, cells in variant.cells.items():
+        what = "all training episodes" if label == "I" else f"the last {LAST_EPISODES} training episodes"
+        rows = [[env_id, *(variant.ours(cells[(env_id, s)]) if (env_id, s) in cells else "—"
+                           for s in variant.schedules)] for env_id in variant.envs]
+        sections.append(variant.write(f"metric_{label}", ["task", *variant.schedules], rows,
+                                      f"Metric {label}: mean return of {what} (mean ± std over seeds)"))
+    return sections
+
+
+def beside(variant: Variant, label: str, reference: Reference, env_id: str, schedule: str,
+           ref_std: bool = True, seed_note: bool = True) -> tuple[str, list]:
+    """One cell of ours (with its seed note unless `seed_note` is False) beside a reference's (its mean ± std, or its
+    mean alone), with its mark ("—" where either has none), and its CSV row."""
+    values, ref = variant.cells[label].get((env_id, schedule)), reference.cells.get((label, env_id, schedule))
+    if values is None or ref is None:
+        return "—" if values is None else f"{variant.ours(values, seed_note)} · —", []
+    mark, (mean, std) = agreement(values, ref), mean_std(values)
+    ref_text = f"{ref[0]:.1f} ± {ref[1]:.1f}" if ref_std else f"{ref[0]:.1f}"
+    return (f"{variant.ours(values, seed_note)} · {ref_text} {mark}".rstrip(),
+            [env_id, schedule, f"{mean:.3f}", f"{std:.3f}", str(len(values)), f"{ref[0]:.3f}", f"{ref[1]:.3f}",
+             str(ref[2]), ref[3], mark])
+
+
+def reference_tables(variant: Variant) -> list[str]:
+    sections = []
+    for label, reference in itertools.product(variant.cells, variant.references):
+        cells = [[beside(variant, label, reference, env_id, s) for s in variant.schedules] for env_id in variant.envs]
+        rows = [[env_id, *(text for text, _ in row)] for env_id, row in zip(variant.envs, cells, strict=True)]
+        csv_rows = [csv_row for row in cells for _, csv_row in row if csv_row]
+        marks = [csv_row[-1] for csv_row in csv_rows]
+        counted = ", ".join(f"{marks.count(m)} {m}" for m in ("≈", "↑", "↓", "(≈)", "(↑)", "(↓)") if marks.count(m))
+        unmarked = f", {marks.count('')} without a mark (too few seeds)" if "" in marks else ""
+        header = ["task", "strategy", "mean", "std", "seeds", "ref_mean", "ref_std", "ref_seeds", "ref_std_over",
+                  "agreement"]
+        sections.append(variant.write(f"metric_{label}_vs_{reference.name}", ["task", *variant.schedules], rows,
+                                      f"Metric {label}, ours · {reference.name.replace('_', ' ')} (mean ± std); "
+                                      f"{counted}{unmarked}", [header, *csv_rows]))
+    return sections
+
+
+def headline_table(variants: list[Variant], out: Path) -> str:
+    """Metric II beside the first reference's mean, on its tasks: those of the default variant, then as the study
+    ran. The reference's std, which the mark weighs, is left to the full tables, and a row whose cells share one seed
+    count below the most gives it once, beside the task, to keep the headline short."""
+    reference, schedules = variants[0].references[0], variants[0].schedules
+    rows = []
+    for variant in variants:
+        for env_id in (e for e in variant.envs if any(key[1] == e for key in reference.cells)):
+            counts = {len(variant.cells["II"][(env_id, s)]) for s in schedules if (env_id, s) in variant.cells["II"]}
+            shared = variant.seed_note(counts.pop()) if len(counts) == 1 else ""
+            cells = [beside(variant, "II", reference, env_id, s, ref_std=False, seed_note=not shared)[0]
+                     for s in schedules]
+            labels = [VARIANT_TITLES[part][1] for part in variant_parts(variant.suffix)] + ([shared] if shared else [])
+            rows.append([env_id + (f" ({', '.join(labels)})" if labels else ""), *cells])
+    return write_markdown(out / "headline.md", ["task", *schedules], rows, f"Metric II, ours (mean ± std) · "
+                          f"{reference.name.replace('_', ' ')} (mean), marked as in the full tables: time limits "
+                          "bootstrapped, and as the study ran where it was run")
+
+
+def best_count_table(variant: Variant) -> list[str]:
+    """Per strategy, the number of tasks where its mean was the highest, over the tasks where every strategy has runs
+    (a task where only some ran would credit those); a tie counts for each tied strategy."""
+    counts = {label: dict.fromkeys(variant.schedules, 0) for label in variant.cells}
+    tasks = [env_id for env_id in variant.envs if all((env_id, s) in variant.cells["I"] for s in variant.schedules)]
+    for (label, cells), env_id in itertools.product(variant.cells.items(), tasks):
+        means = {s: cells[(env_id, s)].mean() for s in variant.schedules}
+        for schedule, mean in means.items():
+            counts[label][schedule] += bool(np.isclose(mean, max(means.values())))
+    rows = [[schedule, *(str(counts[label][schedule]) for label in variant.cells)] for schedule in variant.schedules]
+    return [variant.write("best_counts", ["strategy", "Metric I", "Metric II"], rows,
+                          f"Tasks in which each strategy had the best mean, of the {len(tasks)} where every strategy "
+                          "ran (a tie counts for each tied strategy)")]
+
+
+def reward_threshold(env_id: str) -> float | None:
+    if env_id in THRESHOLDS:
+        return THRESHOLDS[env_id]
+    try:
+        register(env_id)
+        return gym.spec(gymnasium_id(env_id)).reward_threshold
+    except (gym.error.Error, MissingPackage):
+        return None
+
+
+def reached_at(run: FinishedRun, threshold: float) -> int | None:
+    """The global step of the first episode that brings the mean of the last 100 episodes to `threshold`."""
+    if len(run.returns) < LAST_EPISODES:
+        return None
+    # Sums, not means: a window of integer returns whose mean is exactly the threshold stays exactly at it.
+    sums = np.convolve(run.returns, np.ones(LAST_EPISODES), mode="valid")
+    reached = np.flatnonzero(sums >= threshold * LAST_EPISODES)
+    return int(run.steps[reached[0] + LAST_EPISODES - 1]) if len(reached) else None
+
+
+def threshold_table(variant: Variant) -> list[str]:
+    """Per task with a threshold and strategy: 'k/n at lo–hi', k of its n runs reaching it, at these fractions of T."""
+    rows, csv_rows = [], []
+    for env_id in variant.envs:
+        if (threshold := reward_threshold(env_id)) is None:
+            continue
+        row = [env_id, f"{threshold:g}"]
+        for schedule in variant.schedules:
+            runs = sorted((run for run in variant.runs if (run.env_id, run.schedule) == (env_id, schedule)),
+                          key=lambda run: run.seed)
+            fractions = []
+            for run in runs:
+                step, reached = reached_at(run, threshold), ("", "")
+                if step is not None:
+                    fractions.append(step / run.total_timesteps)
+                    reached = (str(step), f"{fractions[-1]:.3f}")
+                csv_rows.append([env_id, str(float(threshold)), schedule, str(run.seed), *reached])
+            cell = f"{len(fractions)}/{len(runs)}" if runs else "—"
+            if fractions:
+                low, high = f"{min(fractions):.2f}", f"{max(fractions):.2f}"
+                cell += f" at {low}" + (f"–{high}" if high != low else "")
+            row.append(cell)
+        rows.append(row)
+    header = ["task", "threshold", "strategy", "seed", "reached_at_step", "fraction_of_T"]
+    return [variant.write("threshold", ["task", "threshold", *variant.schedules], rows,
+                          f"Runs whose mean of {LAST_EPISODES} consecutive training episodes reaches the task's "
+                          "threshold, and at what fraction of their steps (the range over those runs)",
+                          [header, *csv_rows])] if rows else []
+
+
+def welch_table(variant: Variant) -> list[str]:
+    rows = []
+    cells = variant.cells["II"]
+    for env_id, schedule in itertools.product(variant.envs, variant.schedules):
+        values, baseline = cells.get((env_id, schedule)), cells.get((env_id, BASELINE))
+        if schedule == BASELINE or values is None or baseline is None:
+            continue
+        difference = f"{values.mean() - baseline.mean():.1f}"
+        if min(len(values), len(baseline)) < MIN_SEEDS:
+            rows.append([env_id, schedule, difference, "—", "—", f"needs {MIN_SEEDS} seeds or more on each side"])
+            continue
+        low, high = welch_interval(values, baseline)
+        verdict = "better" if low > 0 else "worse" if high < 0 else "no clear difference"
+        rows.append([env_id, schedule, difference, f"{low:.1f}", f"{high:.1f}", verdict])
+    return [variant.write("welch_ci", ["task", "strategy", "difference", "CI low", "CI high", "reading"], rows,
+                          f"Metric II minus {BASELINE}'s: 95% Welch t confidence interval over seeds")]
+
+
+def improvement_tables(variant: Variant) -> list[str]:
+    """P(improves on constant) over the tasks with the most seeds, and over each task group's share of them."""
+    tasks = [env_id for env_id in variant.envs if variant.most_seeds >= MIN_SEEDS
+             and all(len(variant.cells["II"].get((env_id, s), ())) == variant.most_seeds for s in variant.schedules)]
+    if not tasks or BASELINE not in variant.schedules or len(variant.schedules) < 2:
+        return []
+    sets = {"": tasks, **{f"_{group}": [env_id for env_id in tasks if env_id in members]
+                          for group, members in TASK_GROUPS.items()}}
+    sections = []
+    for name, subset in sets.items():
+        if not subset or (name and subset == tasks):
+            continue
+        estimates = probability_of_improvement(variant.cells["II"], subset, variant.schedules)
+        rows = [[schedule, f"{point:.2f}", f"{low:.2f}", f"{high:.2f}"] for schedule, (point, low, high)
+                in estimates.items()]
+        sections.append(variant.write(f"improvement{name}", ["strategy", "P(improves on constant)", "CI low",
+                                                             "CI high"], rows,
+                                      f"Probability that a run of the strategy has a higher Metric II than a run of "
+                                      f"{BASELINE} on the same task (rliable), mean over {', '.join(subset)}, with "
+                                      f"95% stratified bootstrap CIs"))
+        improvement_figure(variant.out / f"improvement{name}{variant.suffix}.png", estimates, subset, variant.title)
+    return sections
+
+
+def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: Path, names: tuple[str, str]) -> str:
+    """Metric II of each cell of `runs` beside the same cell (task, strategy, variant and seeds) of `against`, runs
+    made another way (a population against one process per run): each side's mean ± std, Welch's p-value, ≈ where
+    p ≥ 0.01 (both without spread: where equal), and the probability that a run of `runs` has the higher Metric II,
+    per cell and over each task's cells (rliable, 95% stratified bootstrap CI)."""
+    keyed = {(run.env_id, run.schedule, run.seed, run.variant): run for run in against}
+    cells = {}
+    for run in sorted(runs, key=lambda run: run.seed):
+        other = keyed.get((run.env_id, run.schedule, run.seed, run.variant))
+        if other is None:
+            raise ReportError(f"--against has no run for {run.path}")
+        cells.setdefault((run.variant, run.env_id, run.schedule), []).append(
+            (run.metric_two, other.metric_two))
+    header = ["task", "strategy", "seeds", names[0], names[1], "Welch p", "agrees", f"P({names[0]} > {names[1]})"]
+    rows, by_task, tasks = [], {}, ordered_tasks({env_id for _, env_id, _ in cells})
+    for (variant, env_id, schedule), pairs in sorted(cells.items(), key=lambda item: (
+            item[0][0], tasks.index(item[0][1]), list(SCHEDULES).index(item[0][2]))):
+        ours, theirs = (np.array(side) for side in zip(*pairs, strict=True))
+        if np.ptp(ours) == np.ptp(theirs) == 0:
+            p_value = 1.0 if ours[0] == theirs[0] else 0.0
+        else:
+            with warnings.catch_warnings():  # scipy's notice when the values are all but equal: the p-value stands
+                warnings.simplefilter("ignore", RuntimeWarning)
+                p_value = float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue)
+        task = env_id + variant
+        by_task.setdefault(task, []).append((ours, theirs))
+        rows.append([task, schedule, str(len(ours)), "{:.1f} ± {:.1f}".format(*mean_std(ours)),
+                     "{:.1f} ± {:.1f}".format(*mean_std(theirs)), f"{p_value:.3f}", "≈" if p_value >= 0.01 else "✗",
+                     f"{improvement_probability(ours[:, None], theirs[:, None]):.2f}"])
+    estimates = improvement_estimates({task: [np.stack([ours for ours, _ in pairs], axis=1),
+                                              np.stack([theirs for _, theirs in pairs], axis=1)]
+                                       for task, pairs in by_task.items()})
+    for task, (point, low, high) in estimates.items():
+        rows.append([task, "all", str(sum(len(ours) for ours, _ in by_task[task])), "", "", "", "",
+                     f"{point:.2f} ({low:.2f}-{high:.2f})"])
+    with open(out / "comparison.csv", "w", newline="") as file:
+        csv.writer(file).writerows([header, *rows])
+    return write_markdown(out / "comparison.md", header, rows, f"Metric II, {names[0]} against {names[1]}, the "
+                          "same task, strategy and seeds: Welch's p, ≈ where p ≥ 0.01, and the probability of "
+                          "the higher Metric II (all: over the task's cells, 95% CI)")
+
+
+def gait_table(runs: list[FinishedRun], out: Path) -> list[str]:
+    """Per run of a task in GAITS, every variant (the calibration of a task's settings): its deterministic
+    evaluation, Metric II, and whether it moves (evaluation above the task's level) or stays put."""
+    rows = []
+    for env_id, (level, moves, stays) in GAITS.items():
+        for run in sorted((run for run in runs if run.env_id == env_id), key=lambda run: (run.variant, run.schedule,
+                                                                                           run.seed)):
+            gait = "" if run.evaluation is None else moves if run.evaluation > level else stays
+            rows.append([env_id + run.variant, run.schedule, str(run.seed), "—" if run.evaluation is None else
+                         f"{run.evaluation:.1f}", f"{run.metric_two:.1f}", gait])
+    if not rows:
+        return []
+    header = ["task", "strategy", "seed", "evaluation", "Metric II", "gait"]
+    with open(out / "gaits.csv", "w", newline="") as file:
+        csv.writer(file).writerows([header, *rows])
+    levels = "; ".join(f"{env_id}: {moves} above an evaluation of {level:g}, else {stays}"
+                       for env_id, (level, moves, stays) in GAITS.items())
+    return [write_markdown(out / "gaits.md", header, rows, "Each run's deterministic evaluation, Metric II and gait "
+                           f"({levels}), by variant")]
+
+
+def compute_table(variant: Variant) -> list[str]:
+    rows = []
+    for env_id in variant.envs:
+        runs = [run for run in variant.runs if run.env_id == env_id]
+        seconds = np.array([run.train_seconds for run in runs])
+        timed = not np.isnan(seconds).any()  # summary.json's time: all of them, or the totals would mislead
+        rate = sum(run.total_timesteps for run in runs) / seconds.sum() if timed else float("nan")
+        rows.append([env_id, str(len(runs)), f"{seconds.sum() / 3600:.2f}" if timed else "—",
+                     f"{seconds.mean() / 60:.1f}" if timed else "—", f"{rate:,.0f}" if timed else "—",
+                     *(tally(facts) for facts in zip(*map(how_made, runs), strict=True))])
+    return [variant.write("compute", ["task", "runs", "core-hours", "minutes per run", "steps/s", "CPU", "compiled"],
+                          rows, "Training time (one core per run, summed over resumes; evaluation not included), "
+                          "the CPU it ran on and whether the loss was compiled (--compile), run by run")]
+
+
+TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,
+                                                      best_count_table, welch_table, improvement_tables, compute_table)
