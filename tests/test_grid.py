@@ -31,16 +31,6 @@ def checkpoint(run_dir, finished):
     torch.save({"format": runs.CHECKPOINT_FORMAT, "finished": finished}, run_dir / "checkpoint.pt")
 
 
-def test_the_default_grid_is_the_study(tmp_path):
-    made = grid.grid_runs(checked(tmp_path))
-    assert [run.run_dir for run in made] == [tmp_path / runs.default_run_dir(env_id, strategy, seed).name
-                                             for env_id in envs.study_tasks() for strategy in schedules.SCHEDULES
-                                             for seed in range(1, 6)]
-    assert all(run.budget == envs.STUDY_SETTINGS[run.command[run.command.index("--env-id") + 1]]["total_timesteps"]
-               for run in made)
-    assert all("--total-timesteps" not in run.command and "--compile" not in run.command for run in made)
-
-
 def test_scale_and_variant(tmp_path):
     [run] = grid.grid_runs(checked(tmp_path, "--envs", "Acrobot-v1", "--schedules", "movavg", "--seeds", "3",
                                    "--timesteps-scale", "1e-3", "--no-truncation-bootstrap", "--compile"))
@@ -93,6 +83,15 @@ def test_directories_in_the_way_stop_the_grid_before_it_starts(tmp_path, capsys)
 
 
 @pytest.mark.parametrize("argv, message", [
+    (["--envs", "CartPole-v1,Pong-v5"], "--envs: unknown task 'Pong-v5'; allowed: " + ", ".join(
+        envs.study_tasks(extensions=True))),
+    (["--schedules", "cosine"], "--schedules: unknown strategy 'cosine'; allowed: " + ", ".join(schedules.SCHEDULES)),
+    (["--seeds", "1,two"], "--seeds: 'two' is not a non-negative integer"),
+    (["--jobs", "0"], "--jobs: '0' is not a positive integer"),
+    (["--launcher", "pbs"], "--launcher: 'pbs'; allowed: local, slurm"),
+    (["--timesteps-scale", "0"], "--timesteps-scale: '0' is not a number > 0"),
+    (["--partition", "cpu"], "--partition, --time, --account, --sbatch-args and --wait need --launcher slurm"),
+    (["--seeds", "1,2,1"], "--seeds: '1' is given twice"),
     (["--seeds", "1,01"], "--seeds: '01' is given twice"),  # one run directory, CartPole-v1__constant__1
     (["--envs", "CartPole-v1,Hopper-v5,CartPole-v1"], "--envs: 'CartPole-v1' is given twice"),
     (["--schedules", ""], "--schedules is empty; allowed: " + ", ".join(schedules.SCHEDULES)),

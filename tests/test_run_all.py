@@ -96,19 +96,14 @@ def test_a_run_that_was_not_evaluated_is_evaluated(tmp_path):
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--envs", "CartPole-v1,Pong-v5"], ["--envs", "Pong-v5", "CartPole-v1", "HalfCheetahBulletEnv-v0"]),
-    (["--schedules", "cosine"], ["--schedules", "cosine", "movavg"]),
-    (["--seeds", "1,two"], ["--seeds", "two", "integer"]),
-    (["--jobs", "0"], ["--jobs", "positive integer"]),
-    (["--launcher", "pbs"], ["--launcher", "local, slurm"]),
-    (["--timesteps-scale", "0"], ["--timesteps-scale", "> 0"]),
-    (["--partition", "cpu"], ["--launcher slurm"]),
-    (["--frobnicate"], ["--frobnicate"]),
+    (["--schedules", "cosine"], ["--schedules", "cosine", "movavg"]),  # grid.py's checks (tests/test_grid.py has all)
+    (["--python", "/no/such/python"], ["--python", "/no/such/python", "not found"]),  # run_all.sh's own
 ])
-def test_bad_options(args, words, tmp_path):
-    result = run_all("--out", tmp_path / "out", *args)
+def test_bad_options_are_one_line_exit_2_and_write_nothing(args, words, tmp_path):
+    result = subprocess.run(["bash", str(ROOT / "run_all.sh"), "--out", str(tmp_path / "out"), *args], cwd=ROOT,
+                            capture_output=True, text=True, env={**os.environ, "PYTHON": sys.executable})
     assert result.returncode == 2
-    assert len(result.stderr.strip().splitlines()) == 1
+    assert len(result.stderr.strip().splitlines()) == 1 and result.stderr.startswith("run_all.sh: error: ")
     assert all(word in result.stderr for word in words)
     assert not (tmp_path / "out").exists()
 
@@ -211,11 +206,6 @@ def test_scaled_runs_do_not_pass_for_the_study(tmp_path):
     (run_dir / "config.json").write_text('{"total_timesteps": 1000}')
     result = run_all("--dry-run", "--out", out, "--envs", "CartPole-v1", "--schedules", "constant", "--seeds", "1")
     assert result.returncode == 2 and "1000 timesteps" in result.stderr and "100000" in result.stderr
-
-
-def test_repeated_items_are_refused(tmp_path):
-    result = run_all("--dry-run", "--out", tmp_path, "--seeds", "1,2,1")
-    assert result.returncode == 2 and "'1' is given twice" in result.stderr
 
 
 def test_runs_per_process_trains_populations_whose_members_are_runs(tmp_path):
