@@ -1,5 +1,6 @@
 """The README's worked examples of "Changing the method" do what the README says they do."""
 
+import dataclasses
 import itertools
 import re
 import subprocess
@@ -126,19 +127,9 @@ def test_readme_marker_without_its_table_is_an_error(tmp_path):
         report.update_readme(readme, tmp_path / "out")
 
 
-def test_the_docs_table_of_the_study_settings_is_the_registry():
-    # docs/method.md writes envs.STUDY_SETTINGS out for readers; each number of its table must be the registry's
+def test_the_docs_table_of_the_tasks_settings_is_the_registrys():
+    # docs/method.md shows envs.STUDY_SETTINGS as ppo_clip.py --help prints them (tests/test_cli.py keeps the
+    # article's values apart, on purpose)
     text = (ROOT / "docs" / "method.md").read_text()
-    table = text.split("## The study's settings", 1)[1].split("\n\n")[2]
-    rows = [[cell.strip() for cell in line.strip("|").split("|")] for line in table.splitlines()[2:]]
-    assert [envs.gymnasium_id(row[0].split(" → ")[0]) for row in rows] == envs.study_tasks()
-    defaults = dict(ppo_clip.Args().__dict__)
-    for article_id, total, num_envs, num_steps, batch, epochs, gamma, lam, lr, _ in rows:
-        settings = {**defaults, **envs.task_settings(envs.gymnasium_id(article_id.split(" → ")[0]))}
-        assert (settings["total_timesteps"], settings["num_envs"], settings["num_steps"], settings["minibatch_size"],
-                settings["update_epochs"], settings["gamma"], settings["gae_lambda"]) == (
-            int(float(total)), int(num_envs), int(num_steps), int(batch), int(epochs), float(gamma), float(lam)), \
-            article_id
-        schedule, _, rate = lr.rpartition(" ")
-        assert (settings["lr_schedule"], settings["learning_rate"]) == (
-            "linear" if schedule else "constant", float(rate) if rate else 3e-4), article_id
+    block = text.split("<!-- envs.settings_help:", 1)[1].split("```text\n", 1)[1].split("\n```", 1)[0]
+    assert block == envs.settings_help(dataclasses.asdict(ppo_clip.Args())), "paste envs.settings_help's text"
