@@ -81,8 +81,43 @@ def update_readme(readme: Path, out: Path) -> int:
         return f"<!-- {match.group(1)} -->\n{path.read_text().strip()}\n\n"
 
     text, count = README_TABLE.subn(table, readme.read_text())
-    readme.write_text(text)
+    readme.write_text(fill_figures(text, out, f"--readme {readme}"))
     return count
+
+
+# A number of the prose, filled in from a table report.py wrote: <!--fig:TABLE|ROW|COLUMN-->VALUE<!--/fig-->, the cell
+# of out/TABLE.md in COLUMN and in the one row whose first cells are ROW's comma-separated values. The comments do
+# not show on the page, so a reader sees VALUE, the cell as the table prints it.
+FIGURE = re.compile(r"<!--fig:(?P<table>[\w.-]+)\|(?P<row>[^|>]*)\|(?P<column>[^>]*?)-->(?P<value>.*?)<!--/fig-->")
+
+
+def table_cell(out: Path, table: str, row: str, column: str) -> str:
+    """The cell of out/TABLE.md in `column`, in the row whose first cells are `row`'s comma-separated values;
+    ReportError if the table, the column or exactly one such row is not there."""
+    path = out / f"{table}.md"
+    if not path.exists():
+        raise ReportError(f"{table}|{row}|{column}: {table}.md is not among the tables written to {out}")
+    lines = [line for line in path.read_text().splitlines() if line.startswith("|")]
+    header, *rows = ([cell.strip() for cell in line.strip("|").split(" | ")] for line in lines[:1] + lines[2:])
+    if column not in header:
+        raise ReportError(f"{table}|{row}|{column}: {table}.md has no column {column!r}")
+    keys = row.split(",") if row else []
+    matches = [cells for cells in rows if cells[:len(keys)] == keys]
+    if len(matches) != 1:
+        raise ReportError(f"{table}|{row}|{column}: {len(matches)} rows of {table}.md begin with {keys}")
+    return matches[0][header.index(column)]
+
+
+def fill_figures(text: str, out: Path, where: str) -> str:
+    """`text` with every figure placeholder's value replaced by its table's cell."""
+    def figure(match):
+        try:
+            value = table_cell(out, match["table"], match["row"], match["column"])
+        except ReportError as error:
+            raise ReportError(f"{where}: {error}") from None
+        return f"<!--fig:{match['table']}|{match['row']}|{match['column']}-->{value}<!--/fig-->"
+
+    return FIGURE.sub(figure, text)
 
 
 def build_parser() -> argparse.ArgumentParser:

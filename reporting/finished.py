@@ -63,6 +63,7 @@ class FinishedRun:
     clip_init: float = 0.2  # ε0
     sessions: list[dict] | None = None  # summary.json's record of how each session trained (None: not recorded)
     evaluation: float | None = None  # eval.json's mean return of the deterministic policy (None: not evaluated)
+    clip_lower: float | None = None  # movavg's floor ε_lb (config.json's clip_lower)
 
     @property
     def metric_one(self) -> float:
@@ -102,7 +103,8 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
         evaluation = json.loads(eval_path.read_text())["mean_return"] if eval_path.exists() else None
         runs.append(FinishedRun(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir,
                                 key[3], summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
-                                config.get("clip_init", FinishedRun.clip_init), summary.get("sessions"), evaluation))
+                                config.get("clip_init", FinishedRun.clip_init), summary.get("sessions"), evaluation,
+                                config.get("clip_lower")))
     for variant in sorted({key[3] for key in keys}):
         variant_keys = {key for key in keys if key[3] == variant}
         envs, schedules, seeds = ({key[i] for key in variant_keys} for i in range(3))

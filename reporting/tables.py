@@ -318,6 +318,42 @@ def gait_table(runs: list[FinishedRun], out: Path) -> list[str]:
                            f"({levels}), by variant")]
 
 
+def span(values, form: str = "{:g}") -> str:
+    """'low–high' of `values` in `form`, or the one value where they round alike; '—' where there are none."""
+    if not len(values):
+        return "—"
+    low, high = form.format(min(values)), form.format(max(values))
+    return low if low == high else f"{low}–{high}"
+
+
+def movavg_table(variant: Variant) -> list[str]:
+    """movavg's ε as its runs used it (updates.csv): when it first sits at its floor ε_lb, for what share of the
+    updates, where it ends, and how high it climbs after the floor; per task the range over seeds, per run in the
+    CSV."""
+    runs = sorted((run for run in variant.runs if run.schedule == "movavg" and len(run.clip_ranges)),
+                  key=lambda run: (variant.envs.index(run.env_id), run.seed))
+    header = ["task", "seeds", "floor", "at the floor", "first update at the floor", "share of updates at the floor",
+              "ε at the end", "highest ε after the floor"]
+    csv_rows, per_task = [["task", "seed", "floor", "updates", "first update at the floor",
+                           "share of updates at the floor", "ε at the end", "highest ε after the floor"]], {}
+    for run in runs:
+        floor = run.clip_lower if run.clip_lower is not None else min(0.1, run.clip_init / 2)
+        at_floor = np.isclose(run.clip_ranges, floor, rtol=0, atol=1e-9)  # clamped: exactly the floor
+        first = int(np.argmax(at_floor)) + 1 if at_floor.any() else None
+        highest = float(run.clip_ranges[first - 1:].max()) if first else float("nan")
+        per_task.setdefault(run.env_id, []).append((floor, first, at_floor.mean(), run.clip_ranges[-1], highest))
+        csv_rows.append([run.env_id, str(run.seed), f"{floor:g}", str(len(run.clip_ranges)), str(first or ""),
+                         f"{at_floor.mean():.3f}", f"{run.clip_ranges[-1]:.3f}", f"{highest:.3f}" if first else ""])
+    rows = []
+    for env_id, seeds in per_task.items():
+        floored = [seed for seed in seeds if seed[1] is not None]
+        rows.append([env_id, str(len(seeds)), span([seed[0] for seed in seeds]), f"{len(floored)}/{len(seeds)}",
+                     span([seed[1] for seed in floored]), span([100 * seed[2] for seed in seeds], "{:.0f}%"),
+                     span([seed[3] for seed in seeds], "{:.2f}"), span([seed[4] for seed in floored], "{:.2f}")])
+    return [variant.write("movavg", header, rows, "movavg's ε as its runs used it, the range over seeds",
+                          csv_rows)] if rows else []
+
+
 def compute_table(variant: Variant) -> list[str]:
     rows = []
     for env_id in variant.envs:
@@ -334,4 +370,5 @@ def compute_table(variant: Variant) -> list[str]:
 
 
 TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,
-                                                      best_count_table, welch_table, improvement_tables, compute_table)
+                                                      best_count_table, welch_table, improvement_tables,
+                                                      movavg_table, compute_table)

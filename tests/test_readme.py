@@ -92,13 +92,44 @@ def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_
     for name in tables:
         (tmp_path / "out" / Path(name).name).write_text(f"### {Path(name).stem}\n\n| x |\n|---|\n| 1 |\n")
     copy = tmp_path / "README.md"
-    copy.write_text(text)
+    copy.write_text(report.FIGURE.sub("", text))  # the tables alone
     assert report.update_readme(copy, tmp_path / "out") == len(tables)
     assert copy.read_text().count("| x |") == len(tables) and "\n| task |" not in copy.read_text()
 
 
-def test_the_readme_is_a_front_door():
+def shown(text: str) -> str:
+    """The text a reader sees of a page's figures: their values, without the comments around them."""
+    return report.FIGURE.sub(lambda match: match["value"], text)
+
+
+def test_a_figure_is_the_cell_its_placeholder_names(tmp_path):
+    (tmp_path / "movavg.md").write_text("### t\n\n| task | seeds | floor |\n|---|---|---|\n| A-v1 | 5 | 0.1 |\n"
+                                        "| B-v1 | 3 | 0.05 |\n")
+    text = "floor <!--fig:movavg|B-v1|floor-->0.2<!--/fig--> of <!--fig:movavg|B-v1|seeds-->?<!--/fig--> seeds"
+    assert shown(report.fill_figures(text, tmp_path, "page")) == "floor 0.05 of 3 seeds"
+    for bad, words in (("movavg|C-v1|floor", "0 rows"), ("movavg|A-v1|mean", "no column 'mean'"),
+                       ("gaits|A-v1|floor", "gaits.md is not among")):
+        with pytest.raises(report.ReportError, match=re.escape(words)):
+            report.fill_figures(f"<!--fig:{bad}-->1<!--/fig-->", tmp_path, "page")
+
+
+# Numbers that the README's findings may write without a figure: seed counts, the episodes of Metric II, and the
+# 95% of an interval.
+CONSTANTS = {"1", "3", "5", "100", "95%"}
+
+
+def test_every_number_of_the_findings_is_a_figure_of_the_committed_report():
     readme = (ROOT / "README.md").read_text()
+    findings = readme[readme.index("Findings, "):readme.index("![Learning curves")]
+    assert report.fill_figures(findings, ROOT / "results" / "report", "README.md") == findings
+    prose = re.sub(r"\]\([^)]*\)|`[^`]*`", "]", report.FIGURE.sub("", findings))  # links' targets, code
+    numbers = re.findall(r"(?<![\w.-])\d[\d,.]*%?(?![\w])", prose)
+    assert not set(numbers) - CONSTANTS, f"numbers typed by hand: {sorted(set(numbers) - CONSTANTS)}"
+    assert findings.count("<!--fig:") >= 20
+
+
+def test_the_readme_is_a_front_door():
+    readme = shown((ROOT / "README.md").read_text())
     assert len(readme.encode()) <= 16 * 1024
     results = readme[readme.index("## Results"):readme.index("## Changing the method")]
     assert len(results.encode()) <= 4 * 1024

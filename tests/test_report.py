@@ -504,3 +504,18 @@ def test_gaits_say_which_hopper_runs_hop(tmp_path):
         ["Hopper-v5", "constant", "2", "2410.0", "1800.0", "hops"],
         ["Hopper-v5__cleanrl", "constant", "1", "—", "2200.0", ""]]
     assert "Hopper-v5: hops above an evaluation of 1500, else stands" in (out / "gaits.md").read_text()
+
+
+def test_movavg_table_gives_when_its_epsilon_reaches_the_floor_and_how_long_it_stays(tmp_path):
+    make_run(tmp_path, "Pendulum-v1", "movavg", 1, [1.0] * 100, clip_ranges=(0.2, 0.15, 0.1, 0.1, 0.12, 0.1),
+             config={"clip_lower": 0.1})
+    make_run(tmp_path, "Pendulum-v1", "movavg", 2, [1.0] * 100, clip_ranges=(0.2, 0.18, 0.1, 0.1, 0.1, 0.1),
+             config={"clip_lower": 0.1})
+    make_run(tmp_path, "Pendulum-v1", "movavg", 3, [1.0] * 100, clip_ranges=(0.2, 0.2, 0.19, 0.2, 0.21, 0.2),
+             config={"clip_lower": 0.1})  # never at its floor
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    markdown = (tmp_path / "out" / "movavg.md").read_text()
+    assert "| Pendulum-v1 | 3 | 0.1 | 2/3 | 3 | 0%–67% | 0.10–0.20 | 0.10–0.12 |" in markdown
+    header, *rows = read_csv(tmp_path / "out" / "movavg.csv")
+    assert header[4:6] == ["first update at the floor", "share of updates at the floor"]
+    assert [row[4:6] for row in rows] == [["3", "0.500"], ["3", "0.667"], ["", "0.000"]]
