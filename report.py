@@ -5,6 +5,9 @@
     python report.py results --reference references/article_tables.tsv --reference references/authors_runs.tsv \
         --readme results/README.md                            # results/report/ and the tables of results/README.md
 
+--readme also fills in the page's figures: <!--fig:TABLE|ROW|COLUMN-->VALUE<!--/fig--> becomes the cell of TABLE.md in
+COLUMN, in the row whose first cells are ROW's comma-separated values, so that a number of the prose is the table's.
+
 Reads every run directory under RUNS_DIR (config.json, episodes.csv, updates.csv, summary.json or checkpoint.pt)
 and writes, for each variant of the runs (the way they were made: bootstrapped on gymnasium's envs, the default;
 --no-truncation-bootstrap, the study's handling, whose files end in __no-truncation-bootstrap; --env-backend envpool,
@@ -20,6 +23,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
     welch_ci                  95% Welch t interval of Metric II(strategy) − Metric II(constant), per task
     improvement[_GROUP]       (and .png) P(strategy improves on constant), rliable, 95% stratified bootstrap CIs,
                               over the tasks where every strategy has the most seeds (≥ 3), and each group's share
+    movavg                    movavg's ε as its runs used it: the first update at its floor ε_lb, the share of updates
+                              there, ε at the end and its highest after the floor (per task over seeds; per run in CSV)
     compute                   training time per task, its speed, the CPUs and whether the loss was compiled
     gaits                     per run of a task in GAITS (Hopper-v5), every variant: its deterministic evaluation,
                               Metric II, and its gait (hops above 1,500, else stands)
