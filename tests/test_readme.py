@@ -120,7 +120,7 @@ CONSTANTS = {"1", "3", "5", "100", "95%"}
 
 def test_every_number_of_the_findings_is_a_figure_of_the_committed_report():
     readme = (ROOT / "README.md").read_text()
-    findings = readme[readme.index("Findings, "):readme.index("![Learning curves")]
+    findings = readme[readme.index("Findings ("):readme.index("![Learning curves")]
     assert report.fill_figures(findings, ROOT / "results" / "report", "README.md") == findings
     prose = re.sub(r"\]\([^)]*\)|`[^`]*`", "]", report.FIGURE.sub("", findings))  # links' targets, code
     numbers = re.findall(r"(?<![\w.-])\d[\d,.]*%?(?![\w])", prose)
