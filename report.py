@@ -25,6 +25,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               over the tasks where every strategy has the most seeds (≥ 3), and each group's share
     movavg                    movavg's ε as its runs used it: the first update at its floor ε_lb, the share of updates
                               there, ε at the end and its highest after the floor (per task over seeds; per run in CSV)
+    power                     per task × strategy: the article's Metric II gap to constant (its Table III), our pooled
+                              std, a 5%-level t-test's power at our seeds and the seeds a side that 80% needs
     compute                   training time per task, its speed, the CPUs and whether the loss was compiled
     gaits                     per run of a task in GAITS (Hopper-v5), every variant: its deterministic evaluation,
                               Metric II, and its gait (hops above 1,500, else stands)

@@ -104,3 +104,18 @@ def how_made(run: FinishedRun) -> tuple[str, str]:
     flags = {session.get("compile") for session in sessions}
     return (" + ".join(sorted({session.get("cpu", NOT_RECORDED) for session in sessions})),
             NOT_RECORDED if None in flags else "mixed" if len(flags) > 1 else "yes" if flags.pop() else "no")
+
+
+def t_test_power(gap: float, pooled_std: float, seeds: int, alpha: float = 0.05) -> float:
+    """The probability that a two-sided two-sample t-test at level `alpha` (equal variances, `seeds` runs a side)
+    finds a true difference of `gap` between means whose runs spread with `pooled_std`: the noncentral t's mass beyond
+    the critical values, not the normal approximation (poor at a few seeds)."""
+    df, noncentrality = 2 * seeds - 2, abs(gap) / pooled_std * math.sqrt(seeds / 2)
+    critical = stats.t.ppf(1 - alpha / 2, df)
+    power = float(stats.nct.sf(critical, df, noncentrality) + stats.nct.cdf(-critical, df, noncentrality))
+    return 1.0 if math.isnan(power) else power  # scipy's nct gives NaN only far beyond the critical value
+
+
+def seeds_for_power(gap: float, pooled_std: float, power: float = 0.8, most: int = 1000) -> int | None:
+    """The fewest seeds a side at which t_test_power reaches `power` (None: not within `most`)."""
+    return next((seeds for seeds in range(2, most + 1) if t_test_power(gap, pooled_std, seeds) >= power), None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -38,6 +39,8 @@ from reporting.statistics import (
     mean_std,
     per_cell,
     probability_of_improvement,
+    seeds_for_power,
+    t_test_power,
     tally,
     welch_interval,
 )
@@ -354,6 +357,35 @@ def movavg_table(variant: Variant) -> list[str]:
                           csv_rows)] if rows else []
 
 
+def power_table(variant: Variant) -> list[str]:
+    """Per task and strategy: could our seeds see the article's gap to constant (Metric II, its Table III)? The gap,
+    our two cells' pooled std, the power of a 5%-level t-test at our seeds and the seeds a side that 80% needs."""
+    article = next((reference for reference in variant.references if reference.name == "article"), None)
+    if article is None:
+        return []
+    cells, rows = variant.cells["II"], []
+    for env_id, schedule in itertools.product(variant.envs, variant.schedules):
+        ours, baseline = cells.get((env_id, schedule)), cells.get((env_id, BASELINE))
+        theirs, theirs_baseline = (article.cells.get(("II", env_id, s)) for s in (schedule, BASELINE))
+        if schedule == BASELINE or any(cell is None for cell in (ours, baseline, theirs, theirs_baseline)) or min(
+                len(ours), len(baseline)) < MIN_SEEDS:
+            continue
+        gap = theirs[0] - theirs_baseline[0]
+        pooled = math.sqrt(((len(ours) - 1) * ours.var(ddof=1) + (len(baseline) - 1) * baseline.var(ddof=1))
+                           / (len(ours) + len(baseline) - 2))
+        seeds = min(len(ours), len(baseline))
+        if pooled == 0:  # no spread on either side (CartPole's 500.0): a t-test says nothing
+            rows.append([env_id, schedule, f"{gap:.1f}", "0.0", str(seeds), "—", "—"])
+            continue
+        needed = seeds_for_power(gap, pooled)
+        rows.append([env_id, schedule, f"{gap:.1f}", f"{pooled:.1f}", str(seeds),
+                     f"{t_test_power(gap, pooled, seeds):.2f}", str(needed) if needed else "over 1000"])
+    return [variant.write("power", ["task", "strategy", "article's gap to constant", "pooled std", "seeds",
+                                    "power at these seeds", "seeds for 80%"], rows,
+                          "Could our seeds see the article's Metric II gap to constant? A 5%-level two-sample t-test's "
+                          "power (noncentral t) at our pooled std")] if rows else []
+
+
 def compute_table(variant: Variant) -> list[str]:
     rows = []
     for env_id in variant.envs:
@@ -371,4 +403,4 @@ def compute_table(variant: Variant) -> list[str]:
 
 TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,
                                                       best_count_table, welch_table, improvement_tables,
-                                                      movavg_table, compute_table)
+                                                      movavg_table, power_table, compute_table)

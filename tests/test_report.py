@@ -519,3 +519,36 @@ def test_movavg_table_gives_when_its_epsilon_reaches_the_floor_and_how_long_it_s
     header, *rows = read_csv(tmp_path / "out" / "movavg.csv")
     assert header[4:6] == ["first update at the floor", "share of updates at the floor"]
     assert [row[4:6] for row in rows] == [["3", "0.500"], ["3", "0.667"], ["", "0.000"]]
+
+
+def test_t_test_power_is_the_noncentral_t_not_the_normal_approximation():
+    # Walker2D's case: the article's gap of 221.7 at a pooled std of 116, 5 seeds a side. The normal approximation
+    # says 4.3 seeds give 80%; the t-test's power at 5 is 0.75, and 80% needs 6.
+    assert statistics.t_test_power(221.7, 116.0, 5) == pytest.approx(0.754, abs=0.002)
+    assert statistics.seeds_for_power(221.7, 116.0) == 6
+    rng, hits = np.random.default_rng(0), 0
+    for _ in range(4000):  # what the power means: how often the test finds the gap
+        hits += stats.ttest_ind(rng.normal(0, 116, 5), rng.normal(221.7, 116, 5)).pvalue < 0.05
+    assert hits / 4000 == pytest.approx(0.754, abs=0.025)
+    assert statistics.t_test_power(150.0, 7.1, 5) == 1.0 and statistics.t_test_power(0.0, 5.0, 5) == pytest.approx(0.05)
+
+
+def test_power_table_sets_the_articles_gap_against_our_spread(tmp_path):
+    # CartPole: our constant and linear spread with std 1.58 over 5 seeds; the article's linear is 2.0 above its
+    # constant. Acrobot: no spread on either side, so no t-test can say anything.
+    for seed, offset in zip(SEEDS, OFFSETS, strict=True):
+        for schedule, level in (("constant", 100.0), ("linear", 120.0)):
+            make_run(tmp_path, "CartPole-v1", schedule, seed, synthetic_returns(level, offset), summary=True)
+        for schedule in ("constant", "linear"):
+            make_run(tmp_path, "Acrobot-v1", schedule, seed, synthetic_returns(-80.0, 0.0), summary=True)
+    (tmp_path / "ref.tsv").write_text(REFERENCE_HEADER + "".join(
+        f"article\tII\t{env}\t{env}\t{strategy}\t{mean}\t1.0\t5\tseeds\n" for env, strategy, mean in (
+            ("CartPole-v1", "constant", 100.0), ("CartPole-v1", "linear", 102.0),
+            ("Acrobot-v1", "constant", -90.0), ("Acrobot-v1", "linear", -85.0))))
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out"), "--reference", str(tmp_path / "ref.tsv")]) == 0
+    header, *rows = read_csv(tmp_path / "out" / "power.csv")
+    assert header[2:] == ["article's gap to constant", "pooled std", "seeds", "power at these seeds", "seeds for 80%"]
+    power, needed = statistics.t_test_power(2.0, np.std(OFFSETS, ddof=1), 5), statistics.seeds_for_power(2.0, 1.581)
+    assert 0.2 < power < 0.6 and needed > 5
+    assert rows == [["CartPole-v1", "linear", "2.0", "1.6", "5", f"{power:.2f}", str(needed)],
+                    ["Acrobot-v1", "linear", "5.0", "0.0", "5", "—", "—"]]
