@@ -74,7 +74,7 @@ from reporting.finished import (
 from reporting.tables import TABLES, Variant, comparison_table, gait_table, headline_table
 from schedules import SCHEDULES
 
-README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:\|.*\n)*\n*")
+README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:[^|\n].*\n\n)?(?:\|.*\n)*\n*")
 
 
 def update_readme(readme: Path, out: Path) -> int:

@@ -75,16 +75,26 @@ class Variant:
         note = self.seed_note(len(values)) if seed_note else ""
         return f"{cell} ({note})" if note else cell
 
-    def write(self, name: str, header: list[str], rows: list[list[str]], title: str, csv_rows=None) -> str:
-        """NAME.csv (`csv_rows`, else `rows`) and NAME.md, with the variant's suffix; returns the Markdown."""
+    def write(self, name: str, header: list[str], rows: list[list[str]], title: str, note: str = "",
+              csv_rows=None) -> str:
+        """NAME.csv (`csv_rows`, else `rows`) and NAME.md, with the variant's suffix; returns the Markdown. The
+        variant is said in the note under the title."""
         path = self.out / f"{name}{self.suffix}"
         with open(path.with_suffix(".csv"), "w", newline="") as file:
             csv.writer(file).writerows(csv_rows or [header, *rows])
-        return write_markdown(path.with_suffix(".md"), header, rows, f"{title}; {self.title}")
+        return write_markdown(path.with_suffix(".md"), header, rows, title, f"{note}; {self.title}" if note else
+                              self.title)
 
 
-def write_markdown(path: Path, header: list[str], rows: list[list[str]], title: str) -> str:
-    markdown = "\n".join([f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+TITLE_LENGTH = 120  # the most a table's title may take; what more it has to say goes in the note under it
+
+
+def write_markdown(path: Path, header: list[str], rows: list[list[str]], title: str, note: str = "") -> str:
+    """A table's Markdown, a short title (at most TITLE_LENGTH characters) with a line of text under it."""
+    if len(title) > TITLE_LENGTH:
+        raise ValueError(f"a table's title takes at most {TITLE_LENGTH} characters: {title!r}")
+    markdown = "\n".join([f"### {title}", "", *([note[0].upper() + note[1:] + ".", ""] if note else []),
+                          "| " + " | ".join(header) + " |", "|" + "---|" * len(header),
                           *("| " + " | ".join(row) + " |" for row in rows)])
     path.write_text(markdown + "\n")
     return markdown
@@ -97,7 +107,7 @@ def metric_tables(variant: Variant) -> list[str]:
         rows = [[env_id, *(variant.ours(cells[(env_id, s)]) if (env_id, s) in cells else "—"
                            for s in variant.schedules)] for env_id in variant.envs]
         sections.append(variant.write(f"metric_{label}", ["task", *variant.schedules], rows,
-                                      f"Metric {label}: mean return of {what} (mean ± std over seeds)"))
+                                      f"Metric {label}: mean return of {what}", "mean ± std over seeds"))
     return sections
 
 
@@ -127,7 +137,7 @@ def reference_tables(variant: Variant) -> list[str]:
         header = ["task", "strategy", "mean", "std", "seeds", "ref_mean", "ref_std", "ref_seeds", "ref_std_over",
                   "agreement"]
         sections.append(variant.write(f"metric_{label}_vs_{reference.name}", ["task", *variant.schedules], rows,
-                                      f"Metric {label}, ours · {reference.name.replace('_', ' ')} (mean ± std); "
+                                      f"Metric {label}, ours · {reference.name.replace('_', ' ')} (mean ± std)",
                                       f"{counted}{unmarked}", [header, *csv_rows]))
     return sections
 
@@ -147,7 +157,7 @@ def headline_table(variants: list[Variant], out: Path) -> str:
             labels = [VARIANT_TITLES[part][1] for part in variant_parts(variant.suffix)] + ([shared] if shared else [])
             rows.append([env_id + (f" ({', '.join(labels)})" if labels else ""), *cells])
     return write_markdown(out / "headline.md", ["task", *schedules], rows, f"Metric II, ours (mean ± std) · "
-                          f"{reference.name.replace('_', ' ')} (mean), marked as in the full tables: time limits "
+                          f"{reference.name.replace('_', ' ')} (mean)", "marked as in the full tables: time limits "
                           "bootstrapped, and as the study ran where it was run")
 
 
@@ -162,8 +172,8 @@ def best_count_table(variant: Variant) -> list[str]:
             counts[label][schedule] += bool(np.isclose(mean, max(means.values())))
     rows = [[schedule, *(str(counts[label][schedule]) for label in variant.cells)] for schedule in variant.schedules]
     return [variant.write("best_counts", ["strategy", "Metric I", "Metric II"], rows,
-                          f"Tasks in which each strategy had the best mean, of the {len(tasks)} where every strategy "
-                          "ran (a tie counts for each tied strategy)")]
+                          "Tasks in which each strategy had the best mean", f"of the {len(tasks)} where every "
+                          "strategy ran; a tie counts for each tied strategy")]
 
 
 def reward_threshold(env_id: str) -> float | None:
@@ -212,7 +222,7 @@ def threshold_table(variant: Variant) -> list[str]:
     header = ["task", "threshold", "strategy", "seed", "reached_at_step", "fraction_of_T"]
     return [variant.write("threshold", ["task", "threshold", *variant.schedules], rows,
                           f"Runs whose mean of {LAST_EPISODES} consecutive training episodes reaches the task's "
-                          "threshold, and at what fraction of their steps (the range over those runs)",
+                          "threshold", "how many, and at what fraction of their steps (the range over those runs)",
                           [header, *csv_rows])] if rows else []
 
 
@@ -252,8 +262,8 @@ def improvement_tables(variant: Variant) -> list[str]:
         sections.append(variant.write(f"improvement{name}", ["strategy", "P(improves on constant)", "CI low",
                                                              "CI high"], rows,
                                       f"Probability that a run of the strategy has a higher Metric II than a run of "
-                                      f"{BASELINE} on the same task (rliable), mean over {', '.join(subset)}, with "
-                                      f"95% stratified bootstrap CIs"))
+                                      f"{BASELINE} on the same task", f"rliable's, the mean over {', '.join(subset)}, "
+                                      "with 95% stratified bootstrap CIs"))
         improvement_figure(variant.out / f"improvement{name}{variant.suffix}.png", estimates, subset, variant.title)
     return sections
 
@@ -296,7 +306,7 @@ def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: P
     with open(out / "comparison.csv", "w", newline="") as file:
         csv.writer(file).writerows([header, *rows])
     return write_markdown(out / "comparison.md", header, rows, f"Metric II, {names[0]} against {names[1]}, the "
-                          "same task, strategy and seeds: Welch's p, ≈ where p ≥ 0.01, and the probability of "
+                          "same task, strategy and seeds", "Welch's p, ≈ where p ≥ 0.01, and the probability of "
                           "the higher Metric II (all: over the task's cells, 95% CI)")
 
 
@@ -317,8 +327,8 @@ def gait_table(runs: list[FinishedRun], out: Path) -> list[str]:
         csv.writer(file).writerows([header, *rows])
     levels = "; ".join(f"{env_id}: {moves} above an evaluation of {level:g}, else {stays}"
                        for env_id, (level, moves, stays) in GAITS.items())
-    return [write_markdown(out / "gaits.md", header, rows, "Each run's deterministic evaluation, Metric II and gait "
-                           f"({levels}), by variant")]
+    return [write_markdown(out / "gaits.md", header, rows, "Each run's deterministic evaluation, Metric II and gait, "
+                           "by variant", levels)]
 
 
 def span(values, form: str = "{:g}") -> str:
@@ -353,7 +363,7 @@ def movavg_table(variant: Variant) -> list[str]:
         rows.append([env_id, str(len(seeds)), span([seed[0] for seed in seeds]), f"{len(floored)}/{len(seeds)}",
                      span([seed[1] for seed in floored]), span([100 * seed[2] for seed in seeds], "{:.0f}%"),
                      span([seed[3] for seed in seeds], "{:.2f}"), span([seed[4] for seed in floored], "{:.2f}")])
-    return [variant.write("movavg", header, rows, "movavg's ε as its runs used it, the range over seeds",
+    return [variant.write("movavg", header, rows, "movavg's ε as its runs used it", "the range over seeds",
                           csv_rows)] if rows else []
 
 
@@ -382,8 +392,8 @@ def power_table(variant: Variant) -> list[str]:
                      f"{t_test_power(gap, pooled, seeds):.2f}", str(needed) if needed else "over 1000"])
     return [variant.write("power", ["task", "strategy", "article's gap to constant", "pooled std", "seeds",
                                     "power at these seeds", "seeds for 80%"], rows,
-                          "Could our seeds see the article's Metric II gap to constant? A 5%-level two-sample t-test's "
-                          "power (noncentral t) at our pooled std")] if rows else []
+                          "Could our seeds see the article's Metric II gap to constant?", "a 5%-level two-sample "
+                          "t-test's power (noncentral t) at our pooled std")] if rows else []
 
 
 def compute_table(variant: Variant) -> list[str]:
@@ -397,8 +407,9 @@ def compute_table(variant: Variant) -> list[str]:
                      f"{seconds.mean() / 60:.1f}" if timed else "—", f"{rate:,.0f}" if timed else "—",
                      *(tally(facts) for facts in zip(*map(how_made, runs), strict=True))])
     return [variant.write("compute", ["task", "runs", "core-hours", "minutes per run", "steps/s", "CPU", "compiled"],
-                          rows, "Training time (one core per run, summed over resumes; evaluation not included), "
-                          "the CPU it ran on and whether the loss was compiled (--compile), run by run")]
+                          rows, "Training time, the CPU it ran on and whether the loss was compiled (--compile)",
+                          "one core per run, summed over resumes, evaluation not included; CPU and compilation run by "
+                          "run")]
 
 
 TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,

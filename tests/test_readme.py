@@ -53,7 +53,7 @@ def test_a_new_strategy_appears_in_every_table_and_figure(registries, tmp_path, 
                         str(ROOT / "references" / "article_tables.tsv")]) == 0  # the README's command
     for name in ("metric_I", "metric_II", "best_counts", "welch_ci", "improvement"):
         assert "cosine" in (out / f"{name}.md").read_text(), name
-    header, row = (out / "metric_II_vs_article.md").read_text().splitlines()[2::2]
+    header, _, row = (line for line in (out / "metric_II_vs_article.md").read_text().splitlines() if line[:1] == "|")
     assert header == "| task | constant | linear | cosine |"
     assert row.endswith("| 103.0 ± 1.0 · — |")  # the article has no cosine cell
     assert "cosine (3 seeds)" in figures["curves_classic.png"][0]["legend"]
@@ -148,6 +148,9 @@ def test_readme_tables_end_with_a_blank_line(tmp_path):
     assert readme.read_text().endswith("### Metric II\n\n| task |\n|---|\n| 2 |\n\nFindings:\n")
     assert report.update_readme(readme, tmp_path / "out") == 1  # and leaves it so
     assert readme.read_text().count("| 2 |\n\nFindings:") == 1
+    (tmp_path / "out" / "metric_II.md").write_text("### Metric II\n\nA note.\n\n| task |\n|---|\n| 3 |\n")
+    assert report.update_readme(readme, tmp_path / "out") == 1  # a table with a line of text under its title
+    assert readme.read_text().endswith("### Metric II\n\nA note.\n\n| task |\n|---|\n| 3 |\n\nFindings:\n")
 
 
 def test_readme_marker_without_its_table_is_an_error(tmp_path):

@@ -194,11 +194,11 @@ def test_reference_beside_ours_with_agreement(report_dir):
 def test_headline_table(report_dir):
     _, out = report_dir
     lines = (out / "headline.md").read_text().splitlines()
-    assert lines[0] == ("### Metric II, ours (mean ± std) · test (mean), marked as in the full tables: time limits "
-                        "bootstrapped, and as the study ran where it was run")
-    assert lines[2] == "| task | constant | linear | zshape |"
-    assert lines[4] == "| CartPole-v1 | 100.0 ± 1.6 · 100.5 ≈ | 120.0 ± 1.6 · 100.0 ↑ | 100.0 ± 1.6 · 103.0 ↓ |"
-    assert lines[6] == "| CartPole-v1 (as the study ran, n=2) | 11.5 ± 0.7 · 100.5 | 31.5 ± 0.7 · 100.0 | — |"
+    assert lines[0] == "### Metric II, ours (mean ± std) · test (mean)"
+    assert lines[2] == "Marked as in the full tables: time limits bootstrapped, and as the study ran where it was run."
+    assert lines[4] == "| task | constant | linear | zshape |"
+    assert lines[6] == "| CartPole-v1 | 100.0 ± 1.6 · 100.5 ≈ | 120.0 ± 1.6 · 100.0 ↑ | 100.0 ± 1.6 · 103.0 ↓ |"
+    assert lines[8] == "| CartPole-v1 (as the study ran, n=2) | 11.5 ± 0.7 · 100.5 | 31.5 ± 0.7 · 100.0 | — |"
     text = (out / "report.md").read_text()
     assert "32 finished runs.\n\n" + "\n".join(lines) + "\n\n## Time limits bootstrapped" in text  # first
 
@@ -473,7 +473,7 @@ def test_best_counts_leave_out_tasks_where_a_strategy_has_not_run(tmp_path):
     assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
     counts = {row[0]: row[1:] for row in read_csv(out / "best_counts.csv")[1:]}
     assert counts == {"constant": ["2", "2"], "zshape": ["1", "1"]}
-    assert "of the 2 where every strategy ran (a tie counts for each tied strategy)" in (
+    assert "Of the 2 where every strategy ran; a tie counts for each tied strategy;" in (
         out / "best_counts.md").read_text()
 
 
@@ -552,3 +552,15 @@ def test_power_table_sets_the_articles_gap_against_our_spread(tmp_path):
     assert 0.2 < power < 0.6 and needed > 5
     assert rows == [["CartPole-v1", "linear", "2.0", "1.6", "5", f"{power:.2f}", str(needed)],
                     ["Acrobot-v1", "linear", "5.0", "0.0", "5", "—", "—"]]
+
+
+def test_a_tables_title_is_short_and_the_rest_is_a_line_under_it(report_dir, tmp_path):
+    _, out = report_dir
+    for path in out.glob("*.md"):
+        titles = [line for line in path.read_text().splitlines() if line.startswith("### ")]
+        assert titles and all(len(title) <= 4 + tables.TITLE_LENGTH for title in titles), path.name
+    assert (out / "welch_ci.md").read_text().splitlines()[:3] == [
+        "### Metric II minus constant's: 95% Welch t confidence interval over seeds", "",
+        "Time limits bootstrapped (the default)."]
+    with pytest.raises(ValueError, match="at most 120 characters"):
+        tables.write_markdown(tmp_path / "long.md", ["task"], [], "x" * 121)
