@@ -27,6 +27,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               there, ε at the end and its highest after the floor (per task over seeds; per run in CSV)
     power                     per task × strategy: the article's Metric II gap to constant (its Table III), our pooled
                               std, a 5%-level t-test's power at our seeds and the seeds a side that 80% needs
+    seed_ranges               per task × strategy, the range over seeds of Metric II, of the 100-episode mean at T/2,
+                              of the gain from there, and of the share of episodes cut at the time limit
     compute                   training time per task, its speed, the CPUs and whether the loss was compiled
     gaits                     per run of a task in GAITS (Hopper-v5), every variant: its deterministic evaluation,
                               Metric II, and its gait (hops above 1,500, else stands)

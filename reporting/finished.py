@@ -64,6 +64,8 @@ class FinishedRun:
     sessions: list[dict] | None = None  # summary.json's record of how each session trained (None: not recorded)
     evaluation: float | None = None  # eval.json's mean return of the deterministic policy (None: not evaluated)
     clip_lower: float | None = None  # movavg's floor ε_lb (config.json's clip_lower)
+    lengths: np.ndarray = field(default_factory=lambda: np.zeros(0))  # each training episode's length
+    time_limit: int | None = None  # config.json's max_episode_steps (None: the env's registered one)
 
     @property
     def metric_one(self) -> float:
@@ -92,7 +94,7 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
         if status != "finished":
             problems.append(f"incomplete ({status}): {run_dir.relative_to(runs_dir)}")
             continue
-        steps, returns = read_columns(run_dir / "episodes.csv", "global_step", "return")
+        steps, returns, lengths = read_columns(run_dir / "episodes.csv", "global_step", "return", "length")
         if len(returns) == 0:
             problems.append(f"finished without a single ended episode (budget below one episode?): "
                             f"{run_dir.relative_to(runs_dir)}")
@@ -104,7 +106,7 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
         runs.append(FinishedRun(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir,
                                 key[3], summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
                                 config.get("clip_init", FinishedRun.clip_init), summary.get("sessions"), evaluation,
-                                config.get("clip_lower")))
+                                config.get("clip_lower"), lengths.astype(int), config.get("max_episode_steps")))
     for variant in sorted({key[3] for key in keys}):
         variant_keys = {key for key in keys if key[3] == variant}
         envs, schedules, seeds = ({key[i] for key in variant_keys} for i in range(3))

@@ -64,6 +64,11 @@ class Variant:
         self.cells = {label: per_cell(self.runs, metric) for label, metric in METRICS.items()}
         self.most_seeds = max(len(values) for values in self.cells["I"].values())
 
+    def runs_of(self, env_id: str, schedule: str) -> list[FinishedRun]:
+        """The task's runs of the strategy, by seed."""
+        return sorted((run for run in self.runs if (run.env_id, run.schedule) == (env_id, schedule)),
+                      key=lambda run: run.seed)
+
     def seed_note(self, count: int) -> str:
         """'n=COUNT' where the count is below the most, or too few for a mark; else ''."""
         return f"n={count}" if count < max(self.most_seeds, MIN_SEEDS) else ""
@@ -204,9 +209,7 @@ def threshold_table(variant: Variant) -> list[str]:
             continue
         row = [env_id, f"{threshold:g}"]
         for schedule in variant.schedules:
-            runs = sorted((run for run in variant.runs if (run.env_id, run.schedule) == (env_id, schedule)),
-                          key=lambda run: run.seed)
-            fractions = []
+            runs, fractions = variant.runs_of(env_id, schedule), []
             for run in runs:
                 step, reached = reached_at(run, threshold), ("", "")
                 if step is not None:
@@ -336,7 +339,7 @@ def span(values, form: str = "{:g}") -> str:
     if not len(values):
         return "—"
     low, high = form.format(min(values)), form.format(max(values))
-    return low if low == high else f"{low}–{high}"
+    return low if low == high else f"{low} to {high}" if "-" in low + high else f"{low}–{high}"
 
 
 def movavg_table(variant: Variant) -> list[str]:
@@ -365,6 +368,47 @@ def movavg_table(variant: Variant) -> list[str]:
                      span([seed[3] for seed in seeds], "{:.2f}"), span([seed[4] for seed in floored], "{:.2f}")])
     return [variant.write("movavg", header, rows, "movavg's ε as its runs used it", "the range over seeds",
                           csv_rows)] if rows else []
+
+
+def time_limit(run: FinishedRun) -> int | None:
+    """The run's episode time limit: its own setting, else the one its env is registered with."""
+    if run.time_limit:
+        return run.time_limit
+    try:
+        register(run.env_id)
+        return gym.spec(gymnasium_id(run.env_id)).max_episode_steps
+    except (gym.error.Error, MissingPackage):
+        return None
+
+
+def seed_ranges_table(variant: Variant) -> list[str]:
+    """Per task and strategy, the range over its seeds of Metric II, of the mean of the last 100 episodes by T/2 and
+    of the gain from there to the end, and of the share of episodes cut at the time limit (all, and the last 100)."""
+    header = ["task", "strategy", "seeds", "Metric II", "at T/2", "gain from T/2", "episodes at the time limit",
+              "last 100 at the time limit"]
+    rows, csv_rows = [], [["task", "strategy", "seed", "Metric II", "at T/2", "gain from T/2",
+                           "episodes at the time limit", "last 100 at the time limit"]]
+    for env_id, schedule in itertools.product(variant.envs, variant.schedules):
+        runs = variant.runs_of(env_id, schedule)
+        if not runs:
+            continue
+        seeds = []
+        for run in runs:
+            halfway = run.returns[run.steps <= run.total_timesteps / 2][-LAST_EPISODES:]
+            limit = time_limit(run)
+            at_limit = run.lengths == limit if limit else None
+            seeds.append((run.metric_two, halfway.mean() if len(halfway) else None,
+                          run.metric_two - halfway.mean() if len(halfway) else None,
+                          None if at_limit is None else at_limit.mean(),
+                          None if at_limit is None else at_limit[-LAST_EPISODES:].mean()))
+            csv_rows.append([env_id, schedule, str(run.seed), *("" if value is None else f"{value:.4f}"
+                                                                for value in seeds[-1])])
+        columns = [[value for value in column if value is not None] for column in zip(*seeds, strict=True)]
+        rows.append([env_id, schedule, str(len(runs)), *(span(column, "{:.1f}") for column in columns[:3]),
+                     *(span([100 * value for value in column], "{:.0f}%") for column in columns[3:])])
+    return [variant.write("seed_ranges", header, rows, "The range over seeds of Metric II, of the 100-episode mean at "
+                          "T/2 and of the gain from there", "and the share of episodes that end at the time limit, "
+                          "over the run and over its last 100 (per run in the CSV)", csv_rows)] if rows else []
 
 
 def power_table(variant: Variant) -> list[str]:
@@ -414,4 +458,5 @@ def compute_table(variant: Variant) -> list[str]:
 
 TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,
                                                       best_count_table, welch_table, improvement_tables,
-                                                      movavg_table, power_table, compute_table)
+                                                      movavg_table, power_table, seed_ranges_table,
+                                                      compute_table)

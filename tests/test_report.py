@@ -564,3 +564,18 @@ def test_a_tables_title_is_short_and_the_rest_is_a_line_under_it(report_dir, tmp
         "Time limits bootstrapped (the default)."]
     with pytest.raises(ValueError, match="at most 120 characters"):
         tables.write_markdown(tmp_path / "long.md", ["task"], [], "x" * 121)
+
+
+def test_seed_ranges_give_metric_two_the_mean_at_half_the_steps_the_gain_and_the_time_limits(tmp_path):
+    # 200 episodes over 10,000 steps: the first 100 end by T/2 = 5,000, at the seed's value; the last 100 at 10 times
+    # it. Every episode is 10 steps long: linear's runs set a time limit of 10, constant's have CartPole's 500.
+    for seed, (schedule, sign) in itertools.product((1, 2), (("constant", 1), ("linear", -1))):
+        make_run(tmp_path / "runs", "CartPole-v1", schedule, seed, [sign * seed] * 100 + [sign * 10 * seed] * 100,
+                 summary=True, config={"max_episode_steps": 10} if schedule == "linear" else None)
+    assert report.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
+    header, *rows = read_csv(tmp_path / "out" / "seed_ranges.csv")
+    assert header[3:6] == ["Metric II", "at T/2", "gain from T/2"]
+    assert rows[0] == ["CartPole-v1", "constant", "1", "10.0000", "1.0000", "9.0000", "0.0000", "0.0000"]
+    markdown = (tmp_path / "out" / "seed_ranges.md").read_text()
+    assert "| CartPole-v1 | constant | 2 | 10.0–20.0 | 1.0–2.0 | 9.0–18.0 | 0% | 0% |" in markdown
+    assert "| CartPole-v1 | linear | 2 | -20.0 to -10.0 | -2.0 to -1.0 | -18.0 to -9.0 | 100% | 100% |" in markdown
