@@ -29,6 +29,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               std, a 5%-level t-test's power at our seeds and the seeds a side that 80% needs
     seed_ranges               per task × strategy, the range over seeds of Metric II, of the 100-episode mean at T/2,
                               of the gain from there, and of the share of episodes cut at the time limit
+    twins                     per task × strategy whose seeds ran in both time-limit variants: where the twins part,
+                              how many times later the study's reaches the threshold, its T/2 mean and Metric II
     compute                   training time per task, its speed, the CPUs and whether the loss was compiled
     gaits                     per run of a task in GAITS (Hopper-v5), every variant: its deterministic evaluation,
                               Metric II, and its gait (hops above 1,500, else stands)
@@ -74,6 +76,7 @@ from reporting.finished import (
     variant_title,
 )
 from reporting.tables import TABLES, Variant, comparison_table, gait_table, headline_table
+from reporting.twins import twins_table
 from schedules import SCHEDULES
 
 README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:[^|\n].*\n\n)?(?:\|.*\n)*\n*")
@@ -176,7 +179,7 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
     if references and variants[0].suffix == "":
         sections.insert(0, headline_table(variants, out))
-    sections += gait_table(runs, out)
+    sections += gait_table(runs, out) + twins_table(runs, out)
     objective_figure(out)
     problem_section = "\n".join(["### Missing or incomplete runs", "", *(f"- {p}" for p in problems or ["none"])])
     (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}",

@@ -75,6 +75,12 @@ class FinishedRun:
     def metric_two(self) -> float:
         return float(self.returns[-LAST_EPISODES:].mean())
 
+    @property
+    def at_half(self) -> float | None:
+        """The mean of the last LAST_EPISODES episodes that ended by T/2 (None: none had)."""
+        halfway = self.returns[self.steps <= self.total_timesteps / 2][-LAST_EPISODES:]
+        return float(halfway.mean()) if len(halfway) else None
+
 
 # ---- Reading runs and references -------------------------------------------------------------------------------------
 

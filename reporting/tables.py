@@ -394,11 +394,9 @@ def seed_ranges_table(variant: Variant) -> list[str]:
             continue
         seeds = []
         for run in runs:
-            halfway = run.returns[run.steps <= run.total_timesteps / 2][-LAST_EPISODES:]
             limit = time_limit(run)
             at_limit = run.lengths == limit if limit else None
-            seeds.append((run.metric_two, halfway.mean() if len(halfway) else None,
-                          run.metric_two - halfway.mean() if len(halfway) else None,
+            seeds.append((run.metric_two, run.at_half, None if run.at_half is None else run.metric_two - run.at_half,
                           None if at_limit is None else at_limit.mean(),
                           None if at_limit is None else at_limit[-LAST_EPISODES:].mean()))
             csv_rows.append([env_id, schedule, str(run.seed), *("" if value is None else f"{value:.4f}"

@@ -579,3 +579,22 @@ def test_seed_ranges_give_metric_two_the_mean_at_half_the_steps_the_gain_and_the
     markdown = (tmp_path / "out" / "seed_ranges.md").read_text()
     assert "| CartPole-v1 | constant | 2 | 10.0–20.0 | 1.0–2.0 | 9.0–18.0 | 0% | 0% |" in markdown
     assert "| CartPole-v1 | linear | 2 | -20.0 to -10.0 | -2.0 to -1.0 | -18.0 to -9.0 | 100% | 100% |" in markdown
+
+
+def test_twins_part_where_their_episodes_first_differ_and_the_study_variant_learns_later(tmp_path):
+    # Episode i ends at step 50·(i + 1) of 10,000. Seed 1's twins part at episode 59 (step 3,000): bootstrapped it
+    # scores 500 from there, its twin only from episode 100 on. CartPole's threshold, 475 over 100 episodes, is
+    # reached at step 7,700 and 9,750 (1.27 times later); their means at T/2 are 205 and 0. Seed 2's twins are equal.
+    runs = tmp_path / "runs"
+    for bootstrap, returns in ((True, [0.0] * 59 + [500.0] * 141), (False, [0.0] * 100 + [500.0] * 100)):
+        make_run(runs, "CartPole-v1", "constant", 1, returns, summary=True, truncation_bootstrap=bootstrap)
+        make_run(runs, "CartPole-v1", "constant", 2, [0.0] * 59 + [500.0] * 141, summary=True,
+                 truncation_bootstrap=bootstrap)
+    assert report.main([str(runs), "--out", str(tmp_path / "out")]) == 0
+    header, *rows = read_csv(tmp_path / "out" / "twins.csv")
+    assert header[3:8] == ["parting episode", "part at", "threshold reached later", "at T/2", "Metric II"]
+    assert rows == [["CartPole-v1", "constant", "1", "59", "0.3000", f"{9750 / 7700:.4f}", "-205.0000", "0.0000",
+                     "not recorded"],
+                    ["CartPole-v1", "constant", "2", "", "", "1.0000", "0.0000", "0.0000", "not recorded"]]
+    assert ("| CartPole-v1 | constant | 2 | 0.30 | 1.0×–1.3× | -205.0 to 0.0 | 0.0 | not recorded |"
+            in (tmp_path / "out" / "twins.md").read_text())
