@@ -73,12 +73,12 @@ def test_a_new_task(registries, tmp_path, cli):
 
 
 @pytest.mark.parametrize("page, section, least", [("README.md", ("## Results", "## Changing the method"), 1),
-                                                  ("results/README.md", ("## The tables", "## Running what"), 16)])
+                                                  ("results/README.md", ("## The headline", None), 3)])
 def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_path):
     """Every table of the README's Results section and of results/README.md is, to the letter, the file of
     results/report it names (as git holds it), and report.py --readme is what puts it there."""
     text = (ROOT / page).read_text()
-    text = text[text.index(section[0]):text.index(section[1])]
+    text = text[text.index(section[0]):text.index(section[1]) if section[1] else None]
     if subprocess.run(["git", "status"], cwd=ROOT, capture_output=True).returncode != 0:
         pytest.skip("not a git checkout")
     tables = report.README_TABLE.findall(text)
@@ -113,19 +113,39 @@ def test_a_figure_is_the_cell_its_placeholder_names(tmp_path):
             report.fill_figures(f"<!--fig:{bad}-->1<!--/fig-->", tmp_path, "page")
 
 
+def typed_numbers(text: str) -> set[str]:
+    """The numbers of `text` that no figure placeholder fills in, leaving out links' targets, code, the article's
+    words (in quotes) and T/2."""
+    prose = re.sub(r"\]\([^)]*\)|`[^`]*`|\"[^\"]*\"|T/2", "]", report.FIGURE.sub("", text))
+    return {number.rstrip(",.") for number in re.findall(r"(?<![\w.-])\d[\d,.]*%?(?![\w])", prose)}
+
+
 # Numbers that the README's findings may write without a figure: seed counts, the episodes of Metric II, and the
 # 95% of an interval.
 CONSTANTS = {"1", "3", "5", "100", "95%"}
+# And results/README.md's readings: those, 0 (an interval contains it, ε shrinks to it), a t-test's 5% level and the
+# 80% power it is asked for, 0.5 (even odds), CartPole's capped return of 500 and the PyBullet tasks' ε0 of 0.4.
+READING_CONSTANTS = CONSTANTS | {"0", "5%", "80%", "0.5", "500", "0.4"}
 
 
-def test_every_number_of_the_findings_is_a_figure_of_the_committed_report():
-    readme = (ROOT / "README.md").read_text()
-    findings = readme[readme.index("Findings ("):readme.index("![Learning curves")]
-    assert report.fill_figures(findings, ROOT / "results" / "report", "README.md") == findings
-    prose = re.sub(r"\]\([^)]*\)|`[^`]*`", "]", report.FIGURE.sub("", findings))  # links' targets, code
-    numbers = re.findall(r"(?<![\w.-])\d[\d,.]*%?(?![\w])", prose)
-    assert not set(numbers) - CONSTANTS, f"numbers typed by hand: {sorted(set(numbers) - CONSTANTS)}"
-    assert findings.count("<!--fig:") >= 20
+@pytest.mark.parametrize("page, start, end, constants, least", [
+    ("README.md", "Findings (", "![Learning curves", CONSTANTS, 20),
+    ("results/README.md", "## Classic control", "## Running what", READING_CONSTANTS, 150)])
+def test_every_number_of_a_reading_is_a_figure_of_the_committed_report(page, start, end, constants, least):
+    text = (ROOT / page).read_text()
+    assert report.fill_figures(text, ROOT / "results" / "report", page) == text  # every figure as report.py has it
+    reading = text[text.index(start):text.index(end)]
+    typed = typed_numbers(reading) - constants
+    assert not typed, f"numbers typed by hand: {sorted(typed)}"
+    assert reading.count("<!--fig:") >= least
+
+
+def test_results_readme_is_a_page_a_person_reads():
+    page = shown((ROOT / "results" / "README.md").read_text())
+    assert len(page.encode()) <= 25 * 1024
+    assert page.count("\n| task |") == 3  # the headline, the machines and the gaits; the full tables are linked
+    for link in re.findall(r"\]\((report/[\w./-]+)\)", page):
+        assert (ROOT / "results" / link).exists(), link
 
 
 def test_the_readme_is_a_front_door():
