@@ -44,6 +44,7 @@ from reporting.statistics import (
     tally,
     welch_interval,
 )
+from runs import NO_BOOTSTRAP_SUFFIX
 from schedules import SCHEDULES
 
 
@@ -147,13 +148,16 @@ def reference_tables(variant: Variant) -> list[str]:
     return sections
 
 
+HEADLINE_VARIANTS = ("", NO_BOOTSTRAP_SUFFIX)  # the study's two readings; other ways of making runs have their tables
+
+
 def headline_table(variants: list[Variant], out: Path) -> str:
     """Metric II beside the first reference's mean, on its tasks: those of the default variant, then as the study
     ran. The reference's std, which the mark weighs, is left to the full tables, and a row whose cells share one seed
     count below the most gives it once, beside the task, to keep the headline short."""
     reference, schedules = variants[0].references[0], variants[0].schedules
     rows = []
-    for variant in variants:
+    for variant in (v for v in variants if v.suffix in HEADLINE_VARIANTS):
         for env_id in (e for e in variant.envs if any(key[1] == e for key in reference.cells)):
             counts = {len(variant.cells["II"][(env_id, s)]) for s in schedules if (env_id, s) in variant.cells["II"]}
             shared = variant.seed_note(counts.pop()) if len(counts) == 1 else ""

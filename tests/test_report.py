@@ -487,6 +487,10 @@ def test_envpool_runs_are_a_variant_of_their_own(tmp_path):
     assert read_csv(out / "metric_II.csv")[1][1] == "-150.0 ± 0.0"
     assert read_csv(out / "metric_II__envpool.csv")[1][1] == "-170.0 ± 0.0"
     assert "EnvPool's envs" in (out / "metric_II__envpool.md").read_text()
+    (tmp_path / "ref.tsv").write_text(REFERENCE_HEADER + "test\tII\tPendulum-v1\tPendulum-v1\tconstant\t-160\t5\t5"
+                                                         "\tseeds\n")
+    assert report.main([str(tmp_path / "runs"), "--out", str(out), "--reference", str(tmp_path / "ref.tsv")]) == 0
+    assert "-170.0" not in (out / "headline.md").read_text()  # the headline: the default and the study's variant
     assert run_dir.name == "Pendulum-v1__constant__3"  # the key is the config's, whatever the directory's name
 
 
