@@ -185,14 +185,20 @@ def best_count_table(variant: Variant) -> list[str]:
                           "strategy ran; a tie counts for each tied strategy")]
 
 
+def registered_spec(env_id: str) -> gym.envs.registration.EnvSpec | None:
+    """gymnasium's spec of the task (None: not registered here, or its package is missing)."""
+    try:
+        register(env_id)
+        return gym.spec(gymnasium_id(env_id))
+    except (gym.error.Error, MissingPackage):
+        return None
+
+
 def reward_threshold(env_id: str) -> float | None:
     if env_id in THRESHOLDS:
         return THRESHOLDS[env_id]
-    try:
-        register(env_id)
-        return gym.spec(gymnasium_id(env_id)).reward_threshold
-    except (gym.error.Error, MissingPackage):
-        return None
+    spec = registered_spec(env_id)
+    return spec and spec.reward_threshold
 
 
 def reached_at(run: FinishedRun, threshold: float) -> int | None:
@@ -378,11 +384,8 @@ def time_limit(run: FinishedRun) -> int | None:
     """The run's episode time limit: its own setting, else the one its env is registered with."""
     if run.time_limit:
         return run.time_limit
-    try:
-        register(run.env_id)
-        return gym.spec(gymnasium_id(run.env_id)).max_episode_steps
-    except (gym.error.Error, MissingPackage):
-        return None
+    spec = registered_spec(run.env_id)
+    return spec and spec.max_episode_steps
 
 
 def seed_ranges_table(variant: Variant) -> list[str]:
