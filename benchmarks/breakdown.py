@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import platform
 import sys
 import time
@@ -157,10 +158,22 @@ def main(argv: list[str] | None = None) -> int:
                         help="timed calls of each piece (default: enough for ~8k env steps, at least 1)")
     parser.add_argument("--compile", action="store_true", help="also time the update with the compiled loss")
     parser.add_argument("--sb3-sps", type=float, help="SB3's steps/s on this task (throughput.py), to compare")
+    parser.add_argument("--json", type=Path, help="also write the measurement here (seconds per iteration)")
     args = parser.parse_args(argv)
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
-    print(report(breakdown(args.task, args.repeats, args.compile), args.sb3_sps))
+    result = breakdown(args.task, args.repeats, args.compile)
+    print(report(result, args.sb3_sps))
+    if args.json:
+        import machine
+
+        config = result["config"]
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({
+            "task": config.env_id, "num_envs": config.num_envs, "num_steps": config.num_steps,
+            "update_epochs": config.update_epochs, "minibatch_size": config.minibatch_size,
+            **{key: value for key, value in result.items() if key != "config"}, "machine": machine.context()},
+            indent=2))
     return 0
 
 

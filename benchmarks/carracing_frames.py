@@ -14,8 +14,11 @@ dashboard), not the same place. Steps per second are of one env each with those 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
 import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -66,9 +69,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "carracing_frames.png")
     parser.add_argument("--steps", type=int, default=300, help="steps before the second frame (default 300)")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3, help="measurements of steps/s of each, alternating "
+                        "(default 3; the frames are the first's)")
+    parser.add_argument("--json", type=Path, help="also write the steps/s measured here")
     args = parser.parse_args(argv)
-    if args.steps < 1:
-        parser.error("--steps must be at least 1")
+    if args.steps < 1 or args.repeats < 1:
+        parser.error("--steps and --repeats must be at least 1")
     try:
         import envpool  # noqa: F401
     except ImportError as error:
@@ -78,11 +84,19 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    shown = {"gymnasium 1.4": gymnasium_frames(args.seed, args.steps),
-             "EnvPool 1.2.5": envpool_frames(args.seed, args.steps)}
+    measure = {"gymnasium": gymnasium_frames, "envpool": envpool_frames}
+    frames, rates = {}, {backend: [] for backend in measure}
+    for repeat in range(args.repeats):
+        for backend in measure if repeat % 2 == 0 else list(measure)[::-1]:
+            backend_frames, rate = measure[backend](args.seed, args.steps)
+            frames.setdefault(backend, backend_frames)
+            rates[backend].append(rate)
+    shown = {f"{name} {metadata.version(backend)}": (frames[backend], statistics.median(rates[backend]))
+             for backend, name in (("gymnasium", "gymnasium"), ("envpool", "EnvPool"))}
     figure, axes = plt.subplots(2, 2, figsize=(5.2, 5.6))
-    for row, (name, (frames, rate)) in enumerate(shown.items()):
-        for column, (frame, when) in enumerate(zip(frames, ("after reset", f"after {args.steps} steps"), strict=True)):
+    for row, (name, (frames_shown, rate)) in enumerate(shown.items()):
+        whens = ("after reset", f"after {args.steps} steps")
+        for column, (frame, when) in enumerate(zip(frames_shown, whens, strict=True)):
             axes[row, column].imshow(frame, cmap="gray", vmin=0, vmax=255)
             axes[row, column].set_title(f"{name}, {when}", fontsize=8)
             axes[row, column].axis("off")
@@ -91,6 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     figure.tight_layout()
     figure.savefig(args.out, dpi=120)
     print(f"wrote {args.out}")
+    if args.json:
+        import machine
+
+        args.json.write_text(json.dumps({"steps": args.steps, "repeats": args.repeats, "steps_per_second": rates,
+                                         "machine": machine.context()}, indent=2))
     return 0
 
 

@@ -71,7 +71,10 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{task:<16} {count:>5} {gym_sps:>12,.0f} {pool_sps:>12,.0f} {pool_sps / gym_sps:>7.2f}×")
             rows.append({"task": task, "num_envs": count, "steps": steps, "gymnasium": gym_sps, "envpool": pool_sps})
     if args.json:
-        args.json.write_text(json.dumps({"repeats": args.repeats, "rows": rows}, indent=2))
+        import machine
+
+        args.json.write_text(json.dumps({"repeats": args.repeats, "rows": rows, "machine": machine.context()},
+                                        indent=2))
     return 0
 
 

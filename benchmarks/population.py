@@ -183,9 +183,13 @@ def main(argv: list[str] | None = None) -> int:
     single_env = single_env_seconds(args.task, populations[0]["steps"], args.env_backend)
     print(report(args.task, populations, singles, single_env, args.env_backend))
     if args.json:
+        import machine
+
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"task": args.task, "env_backend": args.env_backend, "compile": args.compile,
                                          "iterations": args.iterations, "populations": populations,
-                                         "singles": singles, "single_env_seconds": single_env}, indent=2))
+                                         "singles": singles, "single_env_seconds": single_env,
+                                         "machine": machine.context()}, indent=2))
     return 0
 
 

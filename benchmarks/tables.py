@@ -3,6 +3,11 @@
     python benchmarks/population.py --task Pendulum-v1 --iterations 2 --compile \\
         --json benchmarks/measurements/population/Pendulum-v1__gymnasium.json
     python benchmarks/env_backends.py --json benchmarks/measurements/env_backends.json
+    python benchmarks/throughput.py --task Pendulum-v1 --compile \\
+        --json benchmarks/measurements/throughput/Pendulum-v1__2.json
+    python benchmarks/breakdown.py --task Pendulum-v1 --compile \\
+        --json benchmarks/measurements/breakdown/Pendulum-v1.json
+    python benchmarks/carracing_frames.py --json benchmarks/measurements/carracing_frames.json
     python benchmarks/tables.py            # rewrites the tables in benchmarks/README.md
     python benchmarks/tables.py --check    # exits 1 if the README's tables are not the measurements'
 
@@ -22,7 +27,7 @@ HERE = Path(__file__).resolve().parent
 MEASUREMENTS = HERE / "measurements"
 README = HERE / "README.md"
 TASK_ORDER = ("CartPole-v1", "Pendulum-v1", "Acrobot-v1", "LunarLanderContinuous-v3", "BipedalWalker-v3",
-              "HopperBulletEnv-v0", "Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+              "CarRacing-v3", "HopperBulletEnv-v0", "Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 BLOCK = re.compile(r"(<!-- tables\.py: (?P<name>[\w-]+) -->\n).*?(<!-- /tables\.py -->)", re.S)
 
 
@@ -88,15 +93,155 @@ def env_backends_table(measurement: dict) -> str:
     return "\n".join(lines)
 
 
+def median(values: list[float]) -> float:
+    ordered = sorted(values)
+    middle = len(ordered) // 2
+    return ordered[middle] if len(ordered) % 2 else (ordered[middle - 1] + ordered[middle]) / 2
+
+
+def spread(values: list[float], unit: str = "") -> str:
+    """The median, and the range where there is more than one value."""
+    if len(values) == 1:
+        return f"{values[0]:,.0f}{unit}"
+    return f"{median(values):,.0f}{unit} ({min(values):,.0f}–{max(values):,.0f})"
+
+
+def ratios(measurement: dict, kind: str) -> list[float]:
+    """ours/SB3 per repeat: the two ran side by side in each."""
+    return [ours["sps"] / sb3["sps"] for ours, sb3 in zip(measurement[kind], measurement["sb3"], strict=True)]
+
+
+def ratio_spread(values: list[float]) -> str:
+    return f"{median(values):.2f}×" + (f" ({min(values):.2f}–{max(values):.2f})" if len(values) > 1 else "")
+
+
+def by_task(measurements: list[dict]) -> list[dict]:
+    return sorted(measurements, key=lambda m: (order(m["task"], ""), m.get("iterations", 0)))
+
+
+def throughput_table(measurements: list[dict]) -> str:
+    """Env steps per second of ours, ours with --compile and SB3's PPO, side by side, and the env alone."""
+    lines = ["| task | env steps a measurement | repeats | ours (steps/s) | ours, `--compile` | SB3 | ours / SB3 | "
+             "ours with `--compile` / SB3 | the env alone |", "|" + "---|" * 9]
+    for m in by_task(measurements):
+        compiled = "ours-compile" in m
+        ceiling = f"{m['ceiling'][0]['sps']:,.0f}"
+        if "ceiling-gymnasium" in m:
+            ceiling += f" ({m['ceiling-gymnasium'][0]['sps']:,.0f} with gymnasium's class)"
+        lines.append(" | ".join([
+            f"| {m['task']}", f"{m['ours'][0]['steps']:,} ({m['iterations']} iterations)", str(m["repeats"]),
+            spread([r["sps"] for r in m["ours"]]),
+            spread([r["sps"] for r in m["ours-compile"]]) if compiled else "—",
+            spread([r["sps"] for r in m["sb3"]]), f"**{ratio_spread(ratios(m, 'ours'))}**",
+            ratio_spread(ratios(m, "ours-compile")) if compiled else "—", ceiling]) + " |")
+    return "\n".join(lines)
+
+
+def memory_table(measurements: list[dict]) -> str:
+    """Peak RSS of each implementation's process (last repeat of each task's longest measurement), and ours' RSS at
+    the end of the first and the second half of the run."""
+    longest = {}
+    for m in by_task(measurements):
+        longest[m["task"]] = m
+    lines = ["| task | ours | ours, `--compile` | SB3 | ours: RSS at the end of the first half, of the second |",
+             "|---|---|---|---|---|"]
+    for m in longest.values():
+        peak = {kind: f"{m[kind][-1]['peak_rss_mb']:,.0f} MiB" if kind in m else "—"
+                for kind in ("ours", "ours-compile", "sb3")}
+        last = m["ours"][-1]
+        lines.append(f"| {m['task']} | {peak['ours']} | {peak['ours-compile']} | {peak['sb3']} | "
+                     f"{last['rss_first_half_end_mb']:,.0f} MiB, {last['rss_second_half_end_mb']:,.0f} MiB |")
+    return "\n".join(lines)
+
+
+def per_1000(measurement: dict, key: str) -> float:
+    """Milliseconds per 1,000 env steps of a breakdown piece (measured in seconds per iteration)."""
+    return measurement[key] / measurement["batch_size"] * 1e6
+
+
+def breakdown_table(measurements: list[dict]) -> str:
+    lines = ["| task | rollout | of which in the env | GAE | update (eager) | of which in kernels | "
+             "update, `--compile` (warm) |", "|" + "---|" * 7]
+    def step(m: dict, key: str) -> str:
+        return f"{m[key] / m['gradient_steps'] * 1e3:.2f} ms a step"
+
+    for m in by_task(measurements):
+        compiled = (f"{per_1000(m, 'update_compiled'):,.0f} ms ({step(m, 'update_compiled')})"
+                    if "update_compiled" in m else "—")
+        lines.append(
+            f"| {m['task']} ({m['num_envs']} envs × {m['num_steps']} steps, {m['update_epochs']} epochs, minibatch "
+            f"{m['minibatch_size']}) | {per_1000(m, 'rollout'):,.0f} ms | {per_1000(m, 'env_in_rollout'):,.0f} ms | "
+            f"{per_1000(m, 'gae'):,.1f} ms | {per_1000(m, 'update'):,.0f} ms ({step(m, 'update')}) | "
+            f"{per_1000(m, 'update_kernels'):,.0f} ms ({step(m, 'update_kernels')}) | {compiled} |")
+    return "\n".join(lines)
+
+
+def floor_table(throughput: list[dict], breakdowns: list[dict]) -> str:
+    """SB3's and our time per 1,000 env steps (throughput's medians, of the task's measurement with the most repeats)
+    beside the floor (breakdown's env share plus kernels), and SB3's time over the floor: the largest ours/SB3 that
+    the floor leaves possible."""
+    chosen = {}
+    for m in sorted(throughput, key=lambda m: (m["repeats"], -m["iterations"])):
+        chosen[m["task"]] = m
+    lines = ["| task | SB3 | ours | floor | largest ours / SB3 the floor allows |", "|---|---|---|---|---|"]
+    for b in by_task([b for b in breakdowns if b["task"] in chosen]):
+        m = chosen[b["task"]]
+        sb3, ours = (1e6 / median([r["sps"] for r in m[kind]]) for kind in ("sb3", "ours"))
+        floor = per_1000(b, "floor")
+        lines.append(f"| {b['task']} | {sb3:,.0f} ms | {ours:,.0f} ms | {floor:,.0f} ms | **{sb3 / floor:.2f}×** |")
+    return "\n".join(lines)
+
+
+def carracing_table(measurement: dict) -> str:
+    rates = measurement["steps_per_second"]
+    gains = [pool / gym for pool, gym in zip(rates["envpool"], rates["gymnasium"], strict=True)]
+    return "\n".join(["| env | steps/s, one env, frames processed |", "|---|---|",
+                      f"| gymnasium | {spread(rates['gymnasium'])} |", f"| EnvPool | {spread(rates['envpool'])} |",
+                      f"| EnvPool / gymnasium | {ratio_spread(gains)} |"])
+
+
+def machines_list(named: dict[str, list[dict]]) -> str:
+    """One line per machine and commit that made the page's measurements, with what it measured."""
+    groups: dict[str, list[str]] = {}
+    for name, measurements in named.items():
+        for m in measurements:
+            where = m.get("machine")
+            key = (f"{where['cpu']}, {where['cpu_count']} cores, Python {where['versions']['python']}, torch "
+                   f"{where['versions']['torch']}, commit {where['commit']}" + (" with local changes" if where["dirty"]
+                                                                                 else "")
+                   if where else "not recorded")
+            groups.setdefault(key, [])
+            if name not in groups[key]:
+                groups[key].append(name)
+    return "\n".join(f"- {key}: {', '.join(names)}" for key, names in groups.items())
+
+
+def load(directory: Path) -> list[dict]:
+    return [json.loads(path.read_text()) for path in sorted(directory.glob("*.json"))]
+
+
 def tables(measurements: Path = MEASUREMENTS) -> dict[str, str]:
     """Every table the README carries, by block name, from the saved measurements."""
-    made = {}
-    populations = [json.loads(path.read_text()) for path in sorted((measurements / "population").glob("*.json"))]
-    if populations:
+    made, named = {}, {}
+    if populations := load(measurements / "population"):
         made["population"] = population_table(populations)
         made["population-time"] = population_time_table(populations)
-    if (measurements / "env_backends.json").exists():
-        made["env-backends"] = env_backends_table(json.loads((measurements / "env_backends.json").read_text()))
+        named["many runs in one process"] = populations
+    if throughput := load(measurements / "throughput"):
+        made["throughput"] = throughput_table(throughput)
+        made["memory"] = memory_table(throughput)
+        named["ours and SB3"] = throughput
+    if breakdowns := load(measurements / "breakdown"):
+        made["breakdown"] = breakdown_table(breakdowns)
+        named["where the time goes"] = breakdowns
+        if throughput:
+            made["floor"] = floor_table(throughput, breakdowns)
+    for name, table, title in (("env_backends", env_backends_table, "EnvPool and gymnasium"),
+                               ("carracing_frames", carracing_table, "CarRacing's frames")):
+        if (path := measurements / f"{name}.json").exists():
+            named[title] = [json.loads(path.read_text())]
+            made[name.replace("_", "-")] = table(named[title][0])
+    made["machines"] = machines_list(named)
     return made
 
 

@@ -247,7 +247,15 @@ def main() -> int:
         print(f"  memory {kind:>12}: peak RSS {last['peak_rss_mb']:.0f} MiB; RSS at the end of the first half "
               f"{last['rss_first_half_end_mb']:.0f} MiB, of the second {last['rss_second_half_end_mb']:.0f} MiB")
     if args.json:
-        args.json.write_text(json.dumps({"task": args.task, "iterations": args.iterations, **results}, indent=2))
+        from importlib import metadata
+
+        import machine
+
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({
+            "task": args.task, "iterations": args.iterations, "repeats": args.repeats, "vector_env": args.vector_env,
+            "machine": machine.context(), "stable-baselines3": metadata.version("stable-baselines3"), **results},
+            indent=2))
     return 0
 
 

@@ -48,3 +48,42 @@ def test_a_block_without_its_measurement_is_an_error_and_others_are_filled():
 
 def test_the_readme_tables_are_the_measurements():
     assert tables.main(["--check"]) == 0, "run python benchmarks/tables.py"
+
+
+def throughput(task, iterations, ours, sb3, compiled=None, machine=None):
+    def results(rates):
+        return [{"steps": 1000, "sps": rate, "peak_rss_mb": 300.0 + i, "rss_first_half_end_mb": 290.0,
+                 "rss_second_half_end_mb": 291.0} for i, rate in enumerate(rates)]
+    measured = {"task": task, "iterations": iterations, "repeats": len(ours), "ours": results(ours),
+                "sb3": results(sb3), "ceiling": results([5000.0]), "machine": machine}
+    if compiled:
+        measured["ours-compile"] = results(compiled)
+    return measured
+
+
+def test_ratios_are_per_repeat_side_by_side_and_the_floor_divides_sb3s_time():
+    short = throughput("Pendulum-v1", 2, ours=[200.0, 300.0, 240.0], sb3=[100.0, 200.0, 120.0],
+                       compiled=[100.0, 150.0, 120.0])
+    long = throughput("Pendulum-v1", 8, ours=[400.0], sb3=[100.0])
+    rows = tables.throughput_table([long, short]).splitlines()[2:]
+    # per-repeat ratios 2.0, 1.5, 2.0: median 2.0, not the ratio of medians (240 / 120 = 2.0 by chance) or of means
+    assert rows[0] == ("| Pendulum-v1 | 1,000 (2 iterations) | 3 | 240 (200–300) | 120 (100–150) | 120 (100–200) | "
+                       "**2.00× (1.50–2.00)** | 1.00× (0.75–1.00) | 5,000 |")
+    assert rows[1].startswith("| Pendulum-v1 | 1,000 (8 iterations) | 1 | 400 | — | 100 | **4.00×** | — |")
+    breakdown = {"task": "Pendulum-v1", "batch_size": 1000, "floor": 0.002, "gradient_steps": 10}
+    # the measurement with the most repeats: SB3 at 120 steps/s is 8,333 ms per 1,000 steps, the floor 2,000 ms
+    assert tables.floor_table([long, short], [breakdown]).splitlines()[2] == (
+        "| Pendulum-v1 | 8,333 ms | 4,167 ms | 2 ms | **4166.67×** |")
+    assert tables.memory_table([short, long]).splitlines()[2] == (
+        "| Pendulum-v1 | 300 MiB | — | 300 MiB | 290 MiB, 291 MiB |")
+
+
+def test_the_machines_list_names_each_machine_and_commit_once():
+    here = {"cpu": "AMD EPYC", "cpu_count": 2, "versions": {"python": "3.11.7", "torch": "2.13.0"}, "commit": "abc1234",
+            "dirty": False}
+    lines = tables.machines_list({"ours and SB3": [throughput("CartPole-v1", 2, [1.0], [1.0], machine=here)] * 2,
+                                  "where the time goes": [{"machine": {**here, "dirty": True}}],
+                                  "many runs in one process": [{}]}).splitlines()
+    assert lines == ["- AMD EPYC, 2 cores, Python 3.11.7, torch 2.13.0, commit abc1234: ours and SB3",
+                     "- AMD EPYC, 2 cores, Python 3.11.7, torch 2.13.0, commit abc1234 with local changes: where the "
+                     "time goes", "- not recorded: many runs in one process"]
