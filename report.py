@@ -31,9 +31,12 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               of the gain from there, and of the share of episodes cut at the time limit
     twins                     per task × strategy whose seeds ran in both time-limit variants: where the twins part,
                               how many times later the study's reaches the threshold, its T/2 mean and Metric II
-    compute                   training time per task, its speed, the CPUs and whether the loss was compiled
+    compute                   core-hours per task (a population's shared among its runs), its speed, the CPUs,
+                              whether the loss was compiled and the runs a process held
     gaits                     per run of a task in GAITS (Hopper-v5), every variant: its deterministic evaluation,
                               Metric II, and its gait (hops above 1,500, else stands)
+    published                 per MuJoCo robot and variant, constant ε: our Metric II and evaluation (the range over
+                              seeds) beside published PPO's (references/published_ppo.tsv)
     curves_GROUP.png          learning curves per task group: mean over seeds, light band ± std, dark band ± s.e.
     schedules.png             ε against t/T, a panel per ε0; a strategy whose ε follows the run: the ε its runs used
     clipped_objective.png     the clipped objective against r for Â > 0 and Â < 0 at a few t
@@ -75,6 +78,7 @@ from reporting.finished import (
     read_reference,
     variant_title,
 )
+from reporting.published import published_table
 from reporting.tables import TABLES, Variant, comparison_table, gait_table, headline_table
 from reporting.twins import twins_table
 from schedules import SCHEDULES
@@ -179,7 +183,7 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
     if references and variants[0].suffix == "":
         sections.insert(0, headline_table(variants, out))
-    sections += gait_table(runs, out) + twins_table(runs, out)
+    sections += gait_table(runs, out) + published_table(runs, out) + twins_table(runs, out)
     objective_figure(out)
     problem_section = "\n".join(["### Missing or incomplete runs", "", *(f"- {p}" for p in problems or ["none"])])
     (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}",

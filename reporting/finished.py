@@ -76,6 +76,14 @@ class FinishedRun:
         return float(self.returns[-LAST_EPISODES:].mean())
 
     @property
+    def core_seconds(self) -> float:
+        """Its share of the training time of the processes it ran in: a population's time shared among its members
+        (summary.json's train_seconds is the process's for every member)."""
+        if not self.sessions or any("train_seconds" not in session for session in self.sessions):
+            return self.train_seconds  # sessions from before summary.json timed each: one process per run
+        return sum(session["train_seconds"] / session.get("population", 1) for session in self.sessions)
+
+    @property
     def at_half(self) -> float | None:
         """The mean of the last LAST_EPISODES episodes that ended by T/2 (None: none had)."""
         halfway = self.returns[self.steps <= self.total_timesteps / 2][-LAST_EPISODES:]

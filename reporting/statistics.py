@@ -4,6 +4,7 @@ probability of improvement."""
 from __future__ import annotations
 
 import math
+import re
 import warnings
 from collections import Counter
 
@@ -98,12 +99,16 @@ def tally(values: list[str]) -> str:
     return counts[0][0] if len(counts) == 1 else "; ".join(f"{value} ({count})" for value, count in counts)
 
 
-def how_made(run: FinishedRun) -> tuple[str, str]:
-    """The CPUs a run trained on, and whether its loss was compiled (yes, no, mixed), from summary.json's sessions."""
+def how_made(run: FinishedRun) -> tuple[str, str, str]:
+    """The CPUs a run trained on (without the vendors' (R) and "Processor"), whether its loss was compiled (yes, no,
+    mixed) and the runs of its processes (1, or a population's size), from summary.json's sessions."""
     sessions = run.sessions or [{}]
     flags = {session.get("compile") for session in sessions}
-    return (" + ".join(sorted({session.get("cpu", NOT_RECORDED) for session in sessions})),
-            NOT_RECORDED if None in flags else "mixed" if len(flags) > 1 else "yes" if flags.pop() else "no")
+    cpus = {re.sub(r"\((R|TM)\)| Processor| CPU", "", session.get("cpu", NOT_RECORDED)) for session in sessions}
+    sizes = {str(session.get("population", 1)) for session in run.sessions} if run.sessions else {NOT_RECORDED}
+    return (" + ".join(sorted(cpus)),
+            NOT_RECORDED if None in flags else "mixed" if len(flags) > 1 else "yes" if flags.pop() else "no",
+            " + ".join(sorted(sizes)))
 
 
 def t_test_power(gap: float, pooled_std: float, seeds: int, alpha: float = 0.05) -> float:

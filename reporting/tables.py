@@ -449,16 +449,16 @@ def compute_table(variant: Variant) -> list[str]:
     rows = []
     for env_id in variant.envs:
         runs = [run for run in variant.runs if run.env_id == env_id]
-        seconds = np.array([run.train_seconds for run in runs])
+        seconds = np.array([run.core_seconds for run in runs])
         timed = not np.isnan(seconds).any()  # summary.json's time: all of them, or the totals would mislead
         rate = sum(run.total_timesteps for run in runs) / seconds.sum() if timed else float("nan")
         rows.append([env_id, str(len(runs)), f"{seconds.sum() / 3600:.2f}" if timed else "—",
                      f"{seconds.mean() / 60:.1f}" if timed else "—", f"{rate:,.0f}" if timed else "—",
                      *(tally(facts) for facts in zip(*map(how_made, runs), strict=True))])
-    return [variant.write("compute", ["task", "runs", "core-hours", "minutes per run", "steps/s", "CPU", "compiled"],
-                          rows, "Training time, the CPU it ran on and whether the loss was compiled (--compile)",
-                          "one core per run, summed over resumes, evaluation not included; CPU and compilation run by "
-                          "run")]
+    header = ["task", "runs", "core-hours", "minutes per run", "steps/s", "CPU", "compiled", "runs a process"]
+    return [variant.write("compute", header, rows, "Training time, the CPU, whether the loss was compiled (--compile) "
+                          "and the runs that shared a process", "one core per process, shared among its runs; summed "
+                          "over resumes, evaluation left out")]
 
 
 TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,

@@ -114,9 +114,9 @@ def test_a_figure_is_the_cell_its_placeholder_names(tmp_path):
 
 
 def typed_numbers(text: str) -> set[str]:
-    """The numbers of `text` that no figure placeholder fills in, leaving out links' targets, code, the article's
-    words (in quotes) and T/2."""
-    prose = re.sub(r"\]\([^)]*\)|`[^`]*`|\"[^\"]*\"|T/2", "]", report.FIGURE.sub("", text))
+    """The numbers of `text` that no figure placeholder or generated table fills in, leaving out links' targets,
+    code, the article's words (in quotes) and T/2."""
+    prose = re.sub(r"\]\([^)]*\)|`[^`]*`|\"[^\"]*\"|T/2", "]", report.README_TABLE.sub("", report.FIGURE.sub("", text)))
     return {number.rstrip(",.") for number in re.findall(r"(?<![\w.-])\d[\d,.]*%?(?![\w])", prose)}
 
 
@@ -124,17 +124,18 @@ def typed_numbers(text: str) -> set[str]:
 # 95% of an interval.
 CONSTANTS = {"1", "3", "5", "100", "95%"}
 # And results/README.md's readings: those, 0 (an interval contains it, ε shrinks to it), a t-test's 5% level and the
-# 80% power it is asked for, 0.5 (even odds), CartPole's capped return of 500 and the PyBullet tasks' ε0 of 0.4.
-READING_CONSTANTS = CONSTANTS | {"0", "5%", "80%", "0.5", "500", "0.4"}
+# 80% power it is asked for, 0.5 (even odds), CartPole's capped return of 500, the PyBullet tasks' ε0 of 0.4 and the
+# evaluation of 1,500 above which a Hopper hops.
+READING_CONSTANTS = CONSTANTS | {"0", "5%", "80%", "0.5", "500", "0.4", "1,500"}
 
 
 @pytest.mark.parametrize("page, start, end, constants, least", [
     ("README.md", "Findings (", "![Learning curves", CONSTANTS, 20),
-    ("results/README.md", "## Classic control", "## Running what", READING_CONSTANTS, 150)])
+    ("results/README.md", "## Classic control", None, READING_CONSTANTS, 150)])
 def test_every_number_of_a_reading_is_a_figure_of_the_committed_report(page, start, end, constants, least):
     text = (ROOT / page).read_text()
     assert report.fill_figures(text, ROOT / "results" / "report", page) == text  # every figure as report.py has it
-    reading = text[text.index(start):text.index(end)]
+    reading = text[text.index(start):text.index(end) if end else None]
     typed = typed_numbers(reading) - constants
     assert not typed, f"numbers typed by hand: {sorted(typed)}"
     assert reading.count("<!--fig:") >= least
@@ -143,7 +144,7 @@ def test_every_number_of_a_reading_is_a_figure_of_the_committed_report(page, sta
 def test_results_readme_is_a_page_a_person_reads():
     page = shown((ROOT / "results" / "README.md").read_text())
     assert len(page.encode()) <= 25 * 1024
-    assert page.count("\n| task |") == 3  # the headline, the machines and the gaits; the full tables are linked
+    assert page.count("\n| task |") == 3  # the headline, the machines and published PPO; the rest are linked
     for link in re.findall(r"\]\((report/[\w./-]+)\)", page):
         assert (ROOT / "results" / link).exists(), link
 

@@ -14,7 +14,8 @@ import envs
 import report
 from conftest import ROOT, make_run
 from reporting import figures as drawing
-from reporting import finished, statistics, tables
+from reporting import finished, published, statistics, tables
+from reporting.finished import ReportError
 from runs import NO_BOOTSTRAP_SUFFIX
 from schedules import SCHEDULES
 
@@ -285,12 +286,12 @@ def test_compute_table(report_dir):
     _, out = report_dir
     rows = {row[0]: row[1:] for row in read_csv(out / "compute.csv")[1:]}
     assert read_csv(out / "compute.csv")[0] == ["task", "runs", "core-hours", "minutes per run", "steps/s", "CPU",
-                                                "compiled"]
+                                                "compiled", "runs a process"]
     assert rows["CartPole-v1"][0] == "15"
     # runs that finished before summary.json existed have no time, and none says how it was made
-    assert rows["CartPole-v1"][1:] == ["—", "—", "—", "not recorded", "not recorded"]
+    assert rows["CartPole-v1"][1:] == ["—", "—", "—", "not recorded", "not recorded", "not recorded"]
     rows = {row[0]: row[1:] for row in read_csv(out / f"compute{NO_BOOTSTRAP_SUFFIX}.csv")[1:]}
-    assert rows["CartPole-v1"] == ["4", "—", "—", "—", "not recorded", "not recorded"]
+    assert rows["CartPole-v1"] == ["4", "—", "—", "—", "not recorded", "not recorded", "not recorded"]
 
 
 def test_compute_table_shows_the_machine_and_compilation(tmp_path):
@@ -303,7 +304,21 @@ def test_compute_table_shows_the_machine_and_compilation(tmp_path):
     assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
     assert read_csv(tmp_path / "out" / "compute.csv")[1] == [
         "Acrobot-v1", "3", "0.08", "1.7", "100", "CPU A (1); CPU A + CPU B (1); CPU A + not recorded (1)",
-        "yes (1); mixed (1); not recorded (1)"]
+        "yes (1); mixed (1); not recorded (1)", "1"]
+
+
+def test_a_population_shares_its_time_among_its_runs(tmp_path):
+    """Every member's summary.json has the population's time: the compute table counts each run's share of it."""
+    session = {"from_step": 0, "to_step": 10_000, "train_seconds": 500.0, "cpu": "Intel(R) Xeon(R) Processor",
+               "compile": True, "population": 5}
+    for seed in range(1, 6):
+        run_dir = make_run(tmp_path, "Acrobot-v1", "constant", seed, [1.0] * 5, summary=True)
+        (run_dir / "summary.json").write_text(json.dumps({"finished": True, "train_seconds": 500.0,
+                                                          "sessions": [session]}))
+    assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
+    # 5 runs of 100 core-seconds each: 0.14 core-hours, 1.7 minutes a run
+    assert read_csv(tmp_path / "out" / "compute.csv")[1] == ["Acrobot-v1", "5", "0.14", "1.7", "100", "Intel Xeon",
+                                                             "yes", "5"]
 
 
 def test_step_labels():
@@ -508,6 +523,29 @@ def test_gaits_say_which_hopper_runs_hop(tmp_path):
         ["Hopper-v5", "constant", "2", "2410.0", "1800.0", "hops"],
         ["Hopper-v5__cleanrl", "constant", "1", "—", "2200.0", ""]]
     assert "Hopper-v5: hops above an evaluation of 1500, else stands" in (out / "gaits.md").read_text()
+
+
+def test_published_ppo_sits_beside_our_constant_runs(tmp_path):
+    for seed, (evaluation, level) in enumerate([(1028.6, 400.0), (26.9, 60.0)], start=1):
+        run_dir = make_run(tmp_path / "runs", "Hopper-v5", "constant", seed, [level] * 100, summary=True)
+        (run_dir / "eval.json").write_text(json.dumps({"mean_return": evaluation, "episodes": 10}))
+    make_run(tmp_path / "runs", "Hopper-v5", "linear", 1, [9.0] * 100, summary=True)  # not constant: left out
+    make_run(tmp_path / "runs", "CartPole-v1", "constant", 1, [9.0] * 100, summary=True)  # not published: left out
+    assert report.main([str(tmp_path / "runs"), "--out", str(tmp_path / "out")]) == 0
+    assert read_csv(tmp_path / "out" / "published.csv") == [
+        ["task", "seeds", "ours: Metric II", "ours: evaluation", "CleanRL", "RL Zoo"],
+        ["Hopper-v5", "2", "60.0–400.0", "26.9–1028.6", "2382.9 ± 271.7 (Hopper-v4, 3)",
+         "2410.4 ± 10.0 (Hopper-v3, 1)"]]
+
+
+@pytest.mark.parametrize("content, words", [
+    ("source\tenv\n", "the header"),
+    ("\t".join(published.COLUMNS) + "\ncleanrl\tCleanRL\tHopper-v5\tHopper-v4\tmany\t1.0\t3\n", "row 2"),
+    ("\t".join(published.COLUMNS) + "\ncleanrl\tCleanRL\tHopper-v5\n", "3 fields")])
+def test_a_bad_published_table_is_named(tmp_path, content, words):
+    (tmp_path / "published.tsv").write_text("# a comment\n" + content)
+    with pytest.raises(ReportError, match=words):
+        published.read_published(tmp_path / "published.tsv")
 
 
 def test_movavg_table_gives_when_its_epsilon_reaches_the_floor_and_how_long_it_stays(tmp_path):
