@@ -22,7 +22,9 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               to the task's threshold (THRESHOLDS, else gymnasium's reward_threshold), and when
     welch_ci                  95% Welch t interval of Metric II(strategy) − Metric II(constant), per task
     improvement[_GROUP]       (and .png) P(strategy improves on constant), rliable, 95% stratified bootstrap CIs,
-                              over the tasks where every strategy has the most seeds (≥ 3), and each group's share
+                              over the study's tasks where every strategy has the most seeds (≥ 3), and each group's
+                              share; improvement_mujoco_study and _robots: over the MuJoCo robots, each at its
+                              study's settings (reporting/robots.py), and over those with the PyBullet robots
     movavg                    movavg's ε as its runs used it: the first update at its floor ε_lb, the share of updates
                               there, ε at the end and its highest after the floor (per task over seeds; per run in CSV)
     power                     per task × strategy: the article's Metric II gap to constant (its Table III), our pooled
@@ -79,6 +81,7 @@ from reporting.finished import (
     variant_title,
 )
 from reporting.published import published_table
+from reporting.robots import robot_improvement_tables
 from reporting.tables import TABLES, Variant, comparison_table, gait_table, headline_table
 from reporting.twins import twins_table
 from schedules import SCHEDULES
@@ -183,7 +186,8 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
     if references and variants[0].suffix == "":
         sections.insert(0, headline_table(variants, out))
-    sections += gait_table(runs, out) + published_table(runs, out) + twins_table(runs, out)
+    sections += robot_improvement_tables(variants, out) + gait_table(runs, out) + published_table(runs, out)
+    sections += twins_table(runs, out)
     objective_figure(out)
     problem_section = "\n".join(["### Missing or incomplete runs", "", *(f"- {p}" for p in problems or ["none"])])
     (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}",

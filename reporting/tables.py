@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 from scipy import stats
 
-from envs import TASK_GROUPS, MissingPackage, gymnasium_id, register
+from envs import EXTENSIONS, TASK_GROUPS, MissingPackage, gymnasium_id, register, study_tasks
 from reporting.figures import improvement_figure
 from reporting.finished import (
     BASELINE,
@@ -258,13 +258,14 @@ def welch_table(variant: Variant) -> list[str]:
 
 
 def improvement_tables(variant: Variant) -> list[str]:
-    """P(improves on constant) over the tasks with the most seeds, and over each task group's share of them."""
-    tasks = [env_id for env_id in variant.envs if variant.most_seeds >= MIN_SEEDS
+    """P(improves on constant) over the study's tasks with the most seeds, and over each of its task groups' share of
+    them (the groups that extend the study have theirs in reporting/robots.py, across variants)."""
+    tasks = [env_id for env_id in variant.envs if variant.most_seeds >= MIN_SEEDS and env_id in study_tasks()
              and all(len(variant.cells["II"].get((env_id, s), ())) == variant.most_seeds for s in variant.schedules)]
     if not tasks or BASELINE not in variant.schedules or len(variant.schedules) < 2:
         return []
     sets = {"": tasks, **{f"_{group}": [env_id for env_id in tasks if env_id in members]
-                          for group, members in TASK_GROUPS.items()}}
+                          for group, members in TASK_GROUPS.items() if group not in EXTENSIONS}}
     sections = []
     for name, subset in sets.items():
         if not subset or (name and subset == tasks):

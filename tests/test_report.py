@@ -525,6 +525,24 @@ def test_gaits_say_which_hopper_runs_hop(tmp_path):
     assert "Hopper-v5: hops above an evaluation of 1500, else stands" in (out / "gaits.md").read_text()
 
 
+def test_the_mujoco_study_is_compared_across_the_settings_its_robots_run_at(tmp_path):
+    """Hopper-v5 runs at CleanRL's settings and the other robots at the Zoo's: the MuJoCo study's probability of
+    improvement pools them; the study's own table leaves the robots that extend it out."""
+    for (env_id, config), (rank, schedule), seed in itertools.product(
+            [("CartPole-v1", {}), ("Hopper-v5", {"settings": "cleanrl"}), ("Walker2d-v5", {}),
+             ("HalfCheetah-v5", {})], enumerate(SCHEDULES), (1, 2, 3)):
+        make_run(tmp_path / "runs", env_id, schedule, seed, [rank * 10.0 + seed] * 100, config=config)
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    assert "the mean over CartPole-v1," in (out / "improvement.md").read_text()
+    assert not (out / "improvement_mujoco.md").exists() and not (out / "improvement_robots.md").exists()
+    study = (out / "improvement_mujoco_study.md").read_text()
+    assert "Hopper-v5__cleanrl, Walker2d-v5, HalfCheetah-v5" in study
+    # every strategy's runs beat every run of constant (rank 0) on every task
+    assert [row[:2] for row in read_csv(out / "improvement_mujoco_study.csv")[1:]] == [
+        [schedule, "1.00"] for schedule in SCHEDULES if schedule != "constant"]
+
+
 def test_published_ppo_sits_beside_our_constant_runs(tmp_path):
     for seed, (evaluation, level) in enumerate([(1028.6, 400.0), (26.9, 60.0)], start=1):
         run_dir = make_run(tmp_path / "runs", "Hopper-v5", "constant", seed, [level] * 100, summary=True)

@@ -1,0 +1,59 @@
+"""The ε_t study on the robots, each at the settings it runs at: rliable's probability that a strategy improves on
+constant over the MuJoCo robots, and over those and the PyBullet robots together (improvement_mujoco_study,
+improvement_robots). The MuJoCo robots' runs lie in two variants (Hopper-v5 at CleanRL's settings, the others at the
+RL Zoo's), so no one variant's tables hold them all."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+from envs import TASK_GROUPS
+from reporting.figures import improvement_figure
+from reporting.finished import BASELINE, MIN_SEEDS
+from reporting.statistics import probability_of_improvement
+from reporting.tables import Variant, write_markdown
+
+# The variant of each robot's ε_t study: its settings' suffix, as its calibration chose them (results/README.md).
+MUJOCO_STUDY = {"Hopper-v5": "__cleanrl", "Walker2d-v5": "", "HalfCheetah-v5": ""}
+ROBOT_STUDIES = {"mujoco_study": MUJOCO_STUDY,
+                 "robots": {**MUJOCO_STUDY, **dict.fromkeys(TASK_GROUPS["pybullet"], "")}}
+
+
+def study_cells(variants: list[Variant], study: dict[str, str]) -> tuple[dict, list[str]] | None:
+    """Metric II of every (task, strategy) of `study`, each from its task's variant, and the strategies; None unless
+    every task has every strategy of its variant at one seed count of at least MIN_SEEDS."""
+    by_suffix = {variant.suffix: variant for variant in variants}
+    if any(suffix not in by_suffix for suffix in study.values()):
+        return None
+    schedules = by_suffix[next(iter(study.values()))].schedules
+    cells = {(env_id, schedule): by_suffix[suffix].cells["II"].get((env_id, schedule))
+             for env_id, suffix in study.items() for schedule in schedules}
+    counts = {len(values) if values is not None else 0 for values in cells.values()}
+    if BASELINE not in schedules or len(schedules) < 2 or len(counts) != 1 or counts.pop() < MIN_SEEDS:
+        return None
+    return cells, schedules
+
+
+def robot_improvement_tables(variants: list[Variant], out: Path) -> list[str]:
+    sections = []
+    for name, study in ROBOT_STUDIES.items():
+        if (found := study_cells(variants, study)) is None:
+            continue
+        cells, schedules = found
+        tasks = list(study)
+        estimates = probability_of_improvement(cells, tasks, schedules)
+        header = ["strategy", "P(improves on constant)", "CI low", "CI high"]
+        rows = [[schedule, f"{point:.2f}", f"{low:.2f}", f"{high:.2f}"] for schedule, (point, low, high)
+                in estimates.items()]
+        with open(out / f"improvement_{name}.csv", "w", newline="") as file:
+            csv.writer(file).writerows([header, *rows])
+        settings = ", ".join(f"{env_id}{suffix}" for env_id, suffix in study.items())
+        sections.append(write_markdown(out / f"improvement_{name}.md", header, rows,
+                                       f"Probability that a run of the strategy beats one of {BASELINE}: "
+                                       f"{'the MuJoCo robots' if name == 'mujoco_study' else 'the robots'}",
+                                       f"rliable's, the mean over {settings} (each task at the settings of its "
+                                       "variant, time limits bootstrapped), with 95% stratified bootstrap CIs"))
+        improvement_figure(out / f"improvement_{name}.png", estimates, tasks,
+                           "each at its study's settings, time limits bootstrapped")
+    return sections
