@@ -35,20 +35,23 @@ for group in ${groups[*]}; do
       "$PYTHON" benchmarks/carracing_frames.py --steps 300 --repeats 3 --json "$OUT/carracing_frames.json" ;;
     population)
       mkdir -p "$OUT/population"
-      while read -r task iterations backends; do
+      while read -r task settings iterations backends; do
+        name=$task$([ "$settings" = study ] || echo "__$settings")
         for backend in $backends; do
-          "$PYTHON" benchmarks/population.py --task "$task" --iterations "$iterations" --sizes 1,5,25 --singles 2 \
-            --compile --env-backend "$backend" --json "$OUT/population/${task}__$backend.json"
+          "$PYTHON" benchmarks/population.py --task "$task" --settings "$settings" --iterations "$iterations" \
+            --sizes 1,5,25 --singles 2 --compile --env-backend "$backend" --json "$OUT/population/${name}__$backend.json"
         done
       done <<'TASKS'
-CartPole-v1 40 gymnasium envpool
-Pendulum-v1 2 gymnasium envpool
-Acrobot-v1 4 gymnasium envpool
-LunarLanderContinuous-v3 2 gymnasium
-BipedalWalker-v3 1 gymnasium
-HopperBulletEnv-v0 1 gymnasium
-Hopper-v5 8 gymnasium envpool
-Walker2d-v5 8 gymnasium envpool
+CartPole-v1 study 40 gymnasium envpool
+Pendulum-v1 study 2 gymnasium envpool
+Acrobot-v1 study 4 gymnasium envpool
+LunarLanderContinuous-v3 study 2 gymnasium
+BipedalWalker-v3 study 1 gymnasium
+HopperBulletEnv-v0 study 1 gymnasium
+Hopper-v5 study 8 gymnasium envpool
+Hopper-v5 cleanrl 4 gymnasium envpool
+Walker2d-v5 study 8 gymnasium envpool
+HalfCheetah-v5 study 8 gymnasium
 TASKS
       ;;
     *) echo "measure.sh: unknown group '$group'; choose from throughput, breakdown, env-backends, carracing," \

@@ -33,13 +33,13 @@ sys.path.insert(0, str(ROOT))
 PIECES = ("env steps", "rollout inference", "loss and backward", "Adam", "the rest")
 
 
-def settings(task: str, iterations: int, backend: str = "gymnasium") -> tuple[list[str], int]:
-    """The flags of a run of `iterations` iterations of `task` at its settings on `backend`, and its steps; a task
-    that is not one exits with the trainer's message."""
+def settings(task: str, iterations: int, backend: str = "gymnasium", named: str = "study") -> tuple[list[str], int]:
+    """The flags of a run of `iterations` iterations of `task` at its `named` settings (--settings) on `backend`, and
+    its steps; a task that is not one exits with the trainer's message."""
     import ppo_clip
     import runs
 
-    flags = ["--env-id", task, "--env-backend", backend]
+    flags = ["--env-id", task, "--env-backend", backend, "--settings", named]
     try:
         args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(flags))
     except (runs.UsageError, ImportError) as error:
@@ -62,7 +62,8 @@ def timed(owner, name: str, totals: dict, piece: str) -> None:
     setattr(owner, name, wrapper)
 
 
-def measure_population(task: str, iterations: int, size: int, backend: str, compile_loss: bool) -> dict:
+def measure_population(task: str, iterations: int, size: int, backend: str, compile_loss: bool,
+                       named: str = "study") -> dict:
     """One population of `size` members in this process, with the time of each piece (PIECES)."""
     import gymnasium
     import torch
@@ -84,7 +85,7 @@ def measure_population(task: str, iterations: int, size: int, backend: str, comp
         timed(self.optimizer, "step", totals, "Adam")
 
     population.Population.__init__ = init
-    flags, steps = settings(task, iterations, backend)
+    flags, steps = settings(task, iterations, backend, named)
     with tempfile.TemporaryDirectory() as out:
         code = population.main([*flags, "--members", ",".join(f"constant:{seed}" for seed in range(1, size + 1)),
                                 "--out", out, *(["--compile"] if compile_loss else [])])
@@ -95,8 +96,9 @@ def measure_population(task: str, iterations: int, size: int, backend: str, comp
     return {"size": size, "steps": steps, "seconds": seconds, "pieces": totals}
 
 
-def single_seconds(task: str, iterations: int, seed: int, compile_loss: bool, backend: str) -> float:
-    flags, _ = settings(task, iterations, backend)
+def single_seconds(task: str, iterations: int, seed: int, compile_loss: bool, backend: str,
+                   named: str = "study") -> float:
+    flags, _ = settings(task, iterations, backend, named)
     with tempfile.TemporaryDirectory() as out:
         result = subprocess.run([sys.executable, str(ROOT / "ppo_clip.py"), *flags, "--seed", str(seed),
                                  "--run-dir", out, *(["--compile"] if compile_loss else [])],
@@ -126,7 +128,7 @@ def report(task: str, populations: list[dict], singles: list[float], single_env:
     return "\n".join(lines)
 
 
-def single_env_seconds(task: str, steps: int, backend: str) -> float:
+def single_env_seconds(task: str, steps: int, backend: str, named: str = "study") -> float:
     """Seconds a single run's vector env spends stepping `steps` steps with random actions (its env-step time)."""
     import numpy as np
 
@@ -135,7 +137,7 @@ def single_env_seconds(task: str, steps: int, backend: str) -> float:
     import runs
 
     args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(
-        ["--env-id", task, "--env-backend", backend]))
+        ["--env-id", task, "--env-backend", backend, "--settings", named]))
     vec_env = envs.base_vector_env(envs.make_vec_env(args, args.num_envs))  # as measure_population times it
     vec_env.reset(seed=0)
     vec_env.action_space.seed(0)
@@ -154,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--singles", type=int, default=3, help="single runs timed (default 3)")
     parser.add_argument("--compile", action="store_true", help="single runs and populations with --compile")
     parser.add_argument("--env-backend", default="gymnasium", choices=("gymnasium", "envpool"))
+    parser.add_argument("--settings", default="study", help="the task's settings, as ppo_clip.py --settings "
+                        "(default: study)")
     parser.add_argument("--json", type=Path, help="also write the measurements here")
     parser.add_argument("--measure", type=int, help=argparse.SUPPRESS)  # one population, in this process
     args = parser.parse_args(argv)
@@ -165,28 +169,30 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--sizes: {args.sizes!r} is not a comma list of population sizes")
     if not sizes or min(sizes) < 1:
         parser.error("--sizes: every population size must be at least 1")
-    settings(args.task, args.iterations, args.env_backend)  # a bad task: one line
+    settings(args.task, args.iterations, args.env_backend, args.settings)  # a bad task or settings: one line
     if args.measure:
         print(json.dumps(measure_population(args.task, args.iterations, args.measure, args.env_backend,
-                                            args.compile)))
+                                            args.compile, args.settings)))
         return 0
     populations = []
     for size in sorted(sizes):
         result = subprocess.run([sys.executable, __file__, "--task", args.task, "--iterations", str(args.iterations),
-                                 "--env-backend", args.env_backend, "--measure", str(size),
+                                 "--env-backend", args.env_backend, "--settings", args.settings,
+                                 "--measure", str(size),
                                  *(["--compile"] if args.compile else [])], capture_output=True, text=True)
         if result.returncode:
             raise SystemExit(result.stderr.strip().splitlines()[-1])
         populations.append(json.loads(result.stdout.strip().splitlines()[-1]))
-    singles = [single_seconds(args.task, args.iterations, seed, args.compile, args.env_backend)
+    singles = [single_seconds(args.task, args.iterations, seed, args.compile, args.env_backend, args.settings)
                for seed in range(1, args.singles + 1)]
-    single_env = single_env_seconds(args.task, populations[0]["steps"], args.env_backend)
+    single_env = single_env_seconds(args.task, populations[0]["steps"], args.env_backend, args.settings)
     print(report(args.task, populations, singles, single_env, args.env_backend))
     if args.json:
         import machine
 
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"task": args.task, "env_backend": args.env_backend, "compile": args.compile,
+        args.json.write_text(json.dumps({"task": args.task, "settings": args.settings,
+                                         "env_backend": args.env_backend, "compile": args.compile,
                                          "iterations": args.iterations, "populations": populations,
                                          "singles": singles, "single_env_seconds": single_env,
                                          "machine": machine.context()}, indent=2))

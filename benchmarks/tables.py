@@ -38,18 +38,22 @@ def order(task: str, backend: str) -> tuple:
 def population_rows(measurements: list[dict]) -> list[dict]:
     """Per measurement: runs per core-hour of each population size against single runs of the same backend, and of
     gymnasium's where that task was also measured on gymnasium; the largest population's split of time."""
-    gym_single = {m["task"]: sum(m["singles"]) / len(m["singles"])
+    def label(m: dict) -> str:  # the task, and its named settings as a run's directory name gives them
+        return m["task"] + ("" if m.get("settings", "study") == "study" else f"__{m['settings']}")
+
+    gym_single = {label(m): sum(m["singles"]) / len(m["singles"])
                   for m in measurements if m["env_backend"] == "gymnasium"}
     rows = []
-    for m in sorted(measurements, key=lambda m: order(m["task"], m["env_backend"])):
+    for m in sorted(measurements, key=lambda m: (*order(m["task"], m["env_backend"])[:2], label(m),
+                                                 m["env_backend"] != "gymnasium")):
         single = sum(m["singles"]) / len(m["singles"])
         largest = m["populations"][-1]
         outside = largest["seconds"] - largest["pieces"]["env steps"]
         rows.append({
-            "task": m["task"], "backend": m["env_backend"], "steps": largest["steps"], "single": single,
+            "task": label(m), "backend": m["env_backend"], "steps": largest["steps"], "single": single,
             "ratios": {p["size"]: p["size"] * single / p["seconds"] for p in m["populations"]},
-            "against_gymnasium": (largest["size"] * gym_single[m["task"]] / largest["seconds"]
-                                  if m["env_backend"] != "gymnasium" and m["task"] in gym_single else None),
+            "against_gymnasium": (largest["size"] * gym_single[label(m)] / largest["seconds"]
+                                  if m["env_backend"] != "gymnasium" and label(m) in gym_single else None),
             "outside": (single - m["single_env_seconds"]) * largest["size"] / outside,
             "largest": largest["size"],
             "shares": {piece: seconds / largest["seconds"] for piece, seconds in largest["pieces"].items()},
