@@ -21,9 +21,11 @@ def git(*args: str) -> str:
 
 
 def context() -> dict:
-    """The measurement's commit (with "dirty" when tracked files differ from it), processor and versions."""
+    """The measurement's commit ("dirty" when tracked files other than the measurements differ from it), processor
+    and versions."""
     import runs
 
     return {"commit": git("rev-parse", "--short", "HEAD") or "unknown",
-            "dirty": bool(git("status", "--porcelain", "--untracked-files=no")),
+            "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                              ":(exclude)benchmarks/measurements")),  # the measurements it writes are not code
             "cpu": runs.cpu_model(), "cpu_count": os.cpu_count(), "versions": runs.package_versions()}
