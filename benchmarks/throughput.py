@@ -211,7 +211,7 @@ def main() -> int:
         if value is not None and value < 1:
             parser.error(f"{flag} must be at least 1, got {value}")
     if args.iterations is None:
-        batch = config_for(args.task, 1)["total_timesteps"]
+        batch = config_for(args.task, 1).total_timesteps
         args.iterations = max(2, round(20_000 / batch))
     if args.worker:
         worker(args.worker, args.task, args.iterations, args.vector_env)
