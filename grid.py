@@ -107,8 +107,8 @@ def option_parser() -> OptionParser:
              "(no bootstrap from V(final observation)); the runs go to "
              "OUT/ENV__SCHEDULE__SEED__no-truncation-bootstrap")
     add("--compile", action="store_true",
-        help="pass --compile to every run: torch.compile the loss, for faster gradient steps on the MLP tasks after a "
-             "compilation per run (worth it for the 1e6 and 2e6 step budgets: benchmarks/README.md)")
+        help="pass --compile to every run: torch.compile the loss, for faster gradient steps on the 64x64 MLP tasks "
+             "after a compilation per run (worth it for the 1e6 and 2e6 step budgets: benchmarks/README.md)")
     add("--env-backend", metavar="gymnasium|envpool", default="gymnasium",
         help="the runs' envs (default: %(default)s); envpool: EnvPool's, for the tasks it runs "
              f"({', '.join(envs.ENVPOOL_TASKS)}), in OUT/ENV__SCHEDULE__SEED__envpool")

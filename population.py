@@ -21,9 +21,9 @@ the step count.
 
 What differs from a single run is rounding: batched products round differently from single ones, so a member's
 numbers agree with its single run's to float precision, not to the bit, and then drift apart as two runs on two CPU
-models do (docs/runs.md). With --compile, the vmapped loss goes through torch.compile: several times faster on the small
-networks, and a member's numbers then depend on its population's size at float rounding too (the kernels are made
-for the population's shapes), as a --compile single run's differ from an uncompiled one's. A population trains
+models do (docs/runs.md). With --compile, the vmapped loss goes through torch.compile (benchmarks/README.md measures
+populations so), and a member's numbers then depend on its population's size at float rounding too (the kernels are
+made for the population's shapes), as a --compile single run's differ from an uncompiled one's. A population trains
 vector observations (no --pixels). With --vector-env async each member's envs run in worker processes of their own,
 as its single run's would, and all members' step at once.
 """

@@ -109,7 +109,7 @@ class RunOptions:
     vector_env: typing.Literal["sync", "async"] = setting(RUNNING_GROUP, "sync", "step the envs in this process or one "
                                                    "process each")
     compile: bool = setting(RUNNING_GROUP, False, "torch.compile the minibatch loss and its backward pass: faster "
-                            "gradient steps for the MLP tasks, after a compilation that pays off on long runs "
+                            "gradient steps for the 64x64 MLP tasks, after a compilation that pays off on long runs "
                             "(benchmarks/README.md)", action="store_true")
     progress: bool | None = setting(RUNNING_GROUP, None, "show a progress bar (default: when stderr is a terminal)")
 

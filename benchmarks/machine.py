@@ -11,6 +11,8 @@ import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+# What the scripts write (not code): a tree that differs from its commit only there is clean.
+OUTPUTS = (":(exclude)benchmarks/measurements", ":(exclude)benchmarks/carracing_frames.png")
 
 
 def git(*args: str) -> str:
@@ -21,11 +23,10 @@ def git(*args: str) -> str:
 
 
 def context() -> dict:
-    """The measurement's commit ("dirty" when tracked files other than the measurements differ from it), processor
-    and versions."""
+    """The measurement's commit ("dirty" when tracked files other than OUTPUTS differ from it), processor and
+    versions."""
     import runs
 
     return {"commit": git("rev-parse", "--short", "HEAD") or "unknown",
-            "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", ".",
-                              ":(exclude)benchmarks/measurements")),  # the measurements it writes are not code
+            "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", *OUTPUTS)),
             "cpu": runs.cpu_model(), "cpu_count": os.cpu_count(), "versions": runs.package_versions()}

@@ -132,8 +132,9 @@ def throughput_table(measurements: list[dict]) -> str:
         ceiling = f"{m['ceiling'][0]['sps']:,.0f}"
         if "ceiling-gymnasium" in m:
             ceiling += f" ({m['ceiling-gymnasium'][0]['sps']:,.0f} with gymnasium's class)"
+        iterations = f"{m['iterations']} iteration{'s' * (m['iterations'] > 1)}"
         lines.append(" | ".join([
-            f"| {m['task']}", f"{m['ours'][0]['steps']:,} ({m['iterations']} iterations)", str(m["repeats"]),
+            f"| {m['task']}", f"{m['ours'][0]['steps']:,} ({iterations})", str(m["repeats"]),
             spread([r["sps"] for r in m["ours"]]),
             spread([r["sps"] for r in m["ours-compile"]]) if compiled else "—",
             spread([r["sps"] for r in m["sb3"]]), f"**{ratio_spread(ratios(m, 'ours'))}**",
