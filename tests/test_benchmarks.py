@@ -114,8 +114,12 @@ def test_env_backends_benchmark_steps_both_backends(tmp_path):
 def test_carracing_frames_figure_shows_both_backends(tmp_path):
     pytest.importorskip("envpool")
     out = tmp_path / "frames.png"
-    process = subprocess.run([sys.executable, "benchmarks/carracing_frames.py", "--steps", "5", "--out", str(out)],
+    process = subprocess.run([sys.executable, "benchmarks/carracing_frames.py", "--steps", "5", "--repeats", "2",
+                              "--out", str(out), "--json", str(tmp_path / "rates.json")],
                              cwd=ROOT, capture_output=True, text=True)
     assert process.returncode == 0, process.stderr[-3000:]
     assert out.read_bytes().startswith(b"\x89PNG")
-    assert [line.split(":")[0] for line in process.stdout.splitlines()[:2]] == ["gymnasium 1.4", "EnvPool 1.2.5"]
+    assert [line.split(":")[0] for line in process.stdout.splitlines()[:2]] == ["gymnasium 1.4.0", "EnvPool 1.2.5"]
+    saved = json.loads((tmp_path / "rates.json").read_text())
+    assert [len(saved["steps_per_second"][backend]) for backend in ("gymnasium", "envpool")] == [2, 2]
+    assert saved["machine"]["cpu_count"] >= 1 and saved["machine"]["commit"]
