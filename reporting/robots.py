@@ -12,7 +12,7 @@ from envs import TASK_GROUPS
 from reporting.figures import improvement_figure
 from reporting.finished import BASELINE, MIN_SEEDS
 from reporting.statistics import probability_of_improvement
-from reporting.tables import Variant, write_markdown
+from reporting.tables import IMPROVEMENT_HEADER, Variant, improvement_rows, write_markdown
 
 # The variant of each robot's ε_t study: its settings' suffix, as its calibration chose them (results/README.md).
 MUJOCO_STUDY = {"Hopper-v5": "__cleanrl", "Walker2d-v5": "", "HalfCheetah-v5": ""}
@@ -43,9 +43,7 @@ def robot_improvement_tables(variants: list[Variant], out: Path) -> list[str]:
         cells, schedules = found
         tasks = list(study)
         estimates = probability_of_improvement(cells, tasks, schedules)
-        header = ["strategy", "P(improves on constant)", "CI low", "CI high"]
-        rows = [[schedule, f"{point:.2f}", f"{low:.2f}", f"{high:.2f}"] for schedule, (point, low, high)
-                in estimates.items()]
+        header, rows = IMPROVEMENT_HEADER, improvement_rows(estimates)
         with open(out / f"improvement_{name}.csv", "w", newline="") as file:
             csv.writer(file).writerows([header, *rows])
         settings = ", ".join(f"{env_id}{suffix}" for env_id, suffix in study.items())

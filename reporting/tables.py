@@ -257,6 +257,15 @@ def welch_table(variant: Variant) -> list[str]:
                           f"Metric II minus {BASELINE}'s: 95% Welch t confidence interval over seeds")]
 
 
+IMPROVEMENT_HEADER = ["strategy", "P(improves on constant)", "CI low", "CI high"]
+
+
+def improvement_rows(estimates: dict) -> list[list[str]]:
+    """A probability-of-improvement table's rows: each strategy's point estimate and 95% CI."""
+    return [[schedule, f"{point:.2f}", f"{low:.2f}", f"{high:.2f}"] for schedule, (point, low, high)
+            in estimates.items()]
+
+
 def improvement_tables(variant: Variant) -> list[str]:
     """P(improves on constant) over the study's tasks with the most seeds, and over each of its task groups' share of
     them (the groups that extend the study have theirs in reporting/robots.py, across variants)."""
@@ -271,10 +280,7 @@ def improvement_tables(variant: Variant) -> list[str]:
         if not subset or (name and subset == tasks):
             continue
         estimates = probability_of_improvement(variant.cells["II"], subset, variant.schedules)
-        rows = [[schedule, f"{point:.2f}", f"{low:.2f}", f"{high:.2f}"] for schedule, (point, low, high)
-                in estimates.items()]
-        sections.append(variant.write(f"improvement{name}", ["strategy", "P(improves on constant)", "CI low",
-                                                             "CI high"], rows,
+        sections.append(variant.write(f"improvement{name}", IMPROVEMENT_HEADER, improvement_rows(estimates),
                                       f"Probability that a run of the strategy has a higher Metric II than a run of "
                                       f"{BASELINE} on the same task", f"rliable's, the mean over {', '.join(subset)}, "
                                       "with 95% stratified bootstrap CIs"))
