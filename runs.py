@@ -569,7 +569,7 @@ class Run:
             self.last_save = time.time()
 
     def save(self, global_step: int, iteration: int, next_obs: torch.Tensor, finished: bool) -> dict:
-        self.sessions[-1].update(to_step=global_step, train_seconds=round(time.time() - self.start_time, 1))
+        self.sessions[-1].update(to_step=global_step, train_seconds=round(time.time() - self.start_time, 3))
         state = {
             "format": CHECKPOINT_FORMAT, "config": saved_settings(self.args), "finished": finished,
             "global_step": global_step, "iteration": iteration,
@@ -597,7 +597,7 @@ class Run:
               + (f"{np.mean(self.recent_returns):.1f}" if self.recent_returns else "none finished"))
         if finished:  # small, so that a copy of the run without its checkpoint still says that it finished
             summary = {"finished": True, "global_step": global_step, "iterations": iteration,
-                       "train_seconds": round(state["train_seconds"], 1), "resumes": len(self.sessions) - 1,
+                       "train_seconds": round(state["train_seconds"], 3), "resumes": len(self.sessions) - 1,
                        "sessions": self.sessions}
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
         else:
