@@ -116,7 +116,7 @@ def option_parser() -> OptionParser:
         help=f"the tasks' settings: study (the default) or {', '.join(envs.NAMED_SETTINGS)}, for the tasks they cover "
              "(python ppo_clip.py --help lists them), in OUT/ENV__SCHEDULE__SEED__NAME")
     add("--runs-per-process", metavar="N", default="1",
-        help="train up to N runs of a task that have not started in one process (population.py): each is the run it "
+        help="train up to N runs of a task that have no checkpoint in one process (population.py): each is the run it "
              "would be alone, for a fraction of the core-hours; 1 (the default): one process per run. Interrupted "
              "runs resume as they were made, and pixel tasks (CarRacing) always run one per process")
     add("--python", metavar="PATH", help="the Python to run with (default: $PYTHON, or python3 from PATH)")
@@ -360,9 +360,10 @@ def saved_population(run_dir: Path) -> tuple[list[str], int | None]:
 
 
 def pack(grid: Grid, pending: list[PlannedRun], found: dict[Path, str]) -> list[Task]:
-    """The processes that make the pending runs. With --runs-per-process N, runs of a task that have not started go
-    into populations of up to N; an interrupted population resumes as one where all its members are interrupted
-    at one step (else, as every other run that has started, its members resume alone)."""
+    """The processes that make the pending runs. With --runs-per-process N, runs of a task without a checkpoint (not
+    started, or stopped before their first checkpoint: start_flags gives their population --overwrite) go into
+    populations of up to N; an interrupted population resumes as one where all its members are interrupted at one
+    step (else, as every other interrupted run, its members resume alone)."""
     if grid.runs_per_process == 1:
         return [Task([run.run_dir], run.command) for run in pending]
     by_dir, tasks, packed = {run.run_dir: run for run in pending}, [], set()
@@ -379,7 +380,8 @@ def pack(grid: Grid, pending: list[PlannedRun], found: dict[Path, str]) -> list[
     for run in pending:
         if run.run_dir in packed:
             continue
-        if found[run.run_dir] != "absent" or envs.task_settings(run.env_id, grid.settings).get("pixels"):
+        if found[run.run_dir] not in ("absent", "started") or envs.task_settings(run.env_id,
+                                                                                   grid.settings).get("pixels"):
             tasks.append(Task([run.run_dir], run.command))
         else:
             fresh.setdefault(run.env_id, []).append(run)

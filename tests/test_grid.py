@@ -242,7 +242,7 @@ def test_a_slurm_task_becomes_the_run(tmp_path):
     assert not (tmp_path / "a").exists()
 
 
-def test_runs_per_process_packs_only_runs_that_have_not_started(tmp_path, capsys):
+def test_runs_per_process_packs_only_runs_without_a_checkpoint(tmp_path, capsys):
     out = tmp_path / "grid"
     finished, interrupted, started = (out / f"CartPole-v1__constant__{seed}" for seed in (1, 2, 3))
     checkpoint(finished, finished=True)
@@ -256,14 +256,16 @@ def test_runs_per_process_packs_only_runs_that_have_not_started(tmp_path, capsys
     lines = [shlex.split(line) for line in printed.splitlines()]
     singles = [words for words in lines if words[1].endswith("ppo_clip.py")]
     populations = [words for words in lines if words[1].endswith("population.py")]
-    assert {(words[words.index("--env-id") + 1], words[-1]) for words in singles if "CartPole-v1" in words} == {
-        ("CartPole-v1", "--resume"), ("CartPole-v1", "--overwrite")}  # the runs that have started, alone
+    assert [words[words.index("--env-id") + 1:][:1] + words[-1:] for words in singles if "CartPole-v1" in words] == [
+        ["CartPole-v1", "--resume"]]  # the interrupted run, alone
     assert sum("CarRacing-v3" in words for words in singles) == 8  # pixels: one process per run
     assert all("--compile" in words for words in singles + populations)
     members = [words[words.index("--members") + 1] for words in populations]
-    assert members == ["constant:4,zshape:1", "zshape:2,zshape:3,zshape:4"]  # even sizes, at most 3
-    assert all(words[words.index("--out") + 1] == str(out) and words[-1] != "--resume" for words in populations)
-    assert messages == "run_all.sh: 15 runs to make in 12 processes, 1 finished runs skipped (dry run: nothing " \
+    # the run stopped before its first checkpoint is packed as the runs that have not started are; even sizes, ≤ 3
+    assert members == ["constant:3,constant:4,zshape:1", "zshape:2,zshape:3,zshape:4"]
+    assert [words[-1] for words in populations] == ["--overwrite", "--compile"]  # its files go
+    assert all(words[words.index("--out") + 1] == str(out) for words in populations)
+    assert messages == "run_all.sh: 15 runs to make in 11 processes, 1 finished runs skipped (dry run: nothing " \
                        "started)\n"
 
 
