@@ -37,6 +37,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               whether the loss was compiled and the runs a process held
     gaits                     per run of a task in GAITS (Hopper-v5), every variant: its deterministic evaluation,
                               Metric II, and its gait (hops above 1,500, else stands)
+    backends                  per task, settings and strategy run on both env backends: each seed's Metric II on
+                              gymnasium's envs and on EnvPool's, and Welch's p (the learning check of EnvPool)
     published                 per MuJoCo robot and variant, constant ε: our Metric II and evaluation (the range over
                               seeds) beside published PPO's (references/published_ppo.tsv)
     curves_GROUP.png          learning curves per task group: mean over seeds, light band ± std, dark band ± s.e.
@@ -82,7 +84,7 @@ from reporting.finished import (
 )
 from reporting.published import published_table
 from reporting.robots import robot_improvement_tables
-from reporting.tables import TABLES, Variant, comparison_table, gait_table, headline_table
+from reporting.tables import TABLES, Variant, backend_table, comparison_table, gait_table, headline_table
 from reporting.twins import twins_table
 from schedules import SCHEDULES
 
@@ -186,7 +188,8 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
     if references and variants[0].suffix == "":
         sections.insert(0, headline_table(variants, out))
-    sections += robot_improvement_tables(variants, out) + gait_table(runs, out) + published_table(runs, out)
+    sections += robot_improvement_tables(variants, out) + gait_table(runs, out) + backend_table(runs, out)
+    sections += published_table(runs, out)
     sections += twins_table(runs, out)
     objective_figure(out)
     problem_section = "\n".join(["### Missing or incomplete runs", "", *(f"- {p}" for p in problems or ["none"])])

@@ -44,7 +44,7 @@ from reporting.statistics import (
     tally,
     welch_interval,
 )
-from runs import NO_BOOTSTRAP_SUFFIX
+from runs import ENVPOOL_SUFFIX, NO_BOOTSTRAP_SUFFIX
 from schedules import SCHEDULES
 
 
@@ -288,6 +288,15 @@ def improvement_tables(variant: Variant) -> list[str]:
     return sections
 
 
+def welch_p(ours: np.ndarray, theirs: np.ndarray) -> float:
+    """Welch's p-value of two samples; for two without spread, 1 where they are equal, else 0."""
+    if np.ptp(ours) == np.ptp(theirs) == 0:
+        return 1.0 if ours[0] == theirs[0] else 0.0
+    with warnings.catch_warnings():  # scipy's notice when the values are all but equal: the p-value stands
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue)
+
+
 def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: Path, names: tuple[str, str]) -> str:
     """Metric II of each cell of `runs` beside the same cell (task, strategy, variant and seeds) of `against`, runs
     made another way (a population against one process per run): each side's mean ± std, Welch's p-value, ≈ where
@@ -306,12 +315,7 @@ def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: P
     for (variant, env_id, schedule), pairs in sorted(cells.items(), key=lambda item: (
             item[0][0], tasks.index(item[0][1]), list(SCHEDULES).index(item[0][2]))):
         ours, theirs = (np.array(side) for side in zip(*pairs, strict=True))
-        if np.ptp(ours) == np.ptp(theirs) == 0:
-            p_value = 1.0 if ours[0] == theirs[0] else 0.0
-        else:
-            with warnings.catch_warnings():  # scipy's notice when the values are all but equal: the p-value stands
-                warnings.simplefilter("ignore", RuntimeWarning)
-                p_value = float(stats.ttest_ind(ours, theirs, equal_var=False).pvalue)
+        p_value = welch_p(ours, theirs)
         task = env_id + variant
         by_task.setdefault(task, []).append((ours, theirs))
         rows.append([task, schedule, str(len(ours)), "{:.1f} ± {:.1f}".format(*mean_std(ours)),
@@ -328,6 +332,39 @@ def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: P
     return write_markdown(out / "comparison.md", header, rows, f"Metric II, {names[0]} against {names[1]}, the "
                           "same task, strategy and seeds", "Welch's p, ≈ where p ≥ 0.01, and the probability of "
                           "the higher Metric II (all: over the task's cells, 95% CI)")
+
+
+def backend_table(runs: list[FinishedRun], out: Path) -> list[str]:
+    """The learning check of --env-backend envpool: Metric II of each seed run on EnvPool's envs beside the same task,
+    strategy, settings and seed on gymnasium's, each side's mean ± std, and Welch's p (≈ where p ≥ 0.05) once both
+    sides have MIN_SEEDS seeds."""
+    keyed = {(run.env_id, run.schedule, run.seed, run.variant): run for run in runs}
+    cells = {}
+    for run in sorted(runs, key=lambda run: run.seed):
+        variant = run.variant.replace(ENVPOOL_SUFFIX, "")
+        if variant != run.variant and (twin := keyed.get((run.env_id, run.schedule, run.seed, variant))):
+            cells.setdefault((run.env_id, variant, run.schedule), []).append((run.seed, twin.metric_two,
+                                                                              run.metric_two))
+    if not cells:
+        return []
+    header = ["task", "strategy", "seeds", "gymnasium, each seed", "EnvPool, each seed", "gymnasium", "EnvPool",
+              "Welch p", "agrees"]
+    rows, tasks = [], ordered_tasks({env_id for env_id, _, _ in cells})
+    for (env_id, variant, schedule), seeds in sorted(cells.items(), key=lambda item: (
+            tasks.index(item[0][0]), item[0][1], list(SCHEDULES).index(item[0][2]))):
+        numbers, gymnasium, envpool = (np.array(side) for side in zip(*seeds, strict=True))
+        tested = len(numbers) >= MIN_SEEDS
+        p_value = welch_p(envpool, gymnasium) if tested else float("nan")
+        rows.append([env_id + variant, schedule, ", ".join(str(seed) for seed in numbers),
+                     ", ".join(f"{value:.1f}" for value in gymnasium), ", ".join(f"{value:.1f}" for value in envpool),
+                     *(("{:.1f} ± {:.1f}" if len(side) > 1 else "{:.1f}").format(*mean_std(side))
+                       for side in (gymnasium, envpool)),
+                     f"{p_value:.2f}" if tested else "—", ("≈" if p_value >= 0.05 else "✗") if tested else ""])
+    with open(out / "backends.csv", "w", newline="") as file:
+        csv.writer(file).writerows([header, *rows])
+    return [write_markdown(out / "backends.md", header, rows, "Metric II on EnvPool's envs and on gymnasium's, the "
+                           "same task, settings, strategy and seeds", f"Welch's p, ≈ where p ≥ 0.05, with "
+                           f"{MIN_SEEDS} seeds or more on each side; each run's gait in gaits.md")]
 
 
 def gait_table(runs: list[FinishedRun], out: Path) -> list[str]:

@@ -525,6 +525,34 @@ def test_gaits_say_which_hopper_runs_hop(tmp_path):
     assert "Hopper-v5: hops above an evaluation of 1500, else stands" in (out / "gaits.md").read_text()
 
 
+def test_envpool_runs_are_checked_against_the_same_seeds_on_gymnasium(tmp_path):
+    """backends pairs each EnvPool run with the gymnasium run of its task, settings, strategy and seed, and tests the
+    cell by Welch once both sides have 3 seeds."""
+    cleanrl, envpool = {"settings": "cleanrl"}, {"env_backend": "envpool"}
+    for seed in (1, 2, 3):
+        make_run(tmp_path / "runs" / "gymnasium", "Pendulum-v1", "constant", seed, [100.0 + seed] * 100)
+        make_run(tmp_path / "runs" / "envpool", "Pendulum-v1", "constant", seed, [110.0 + seed] * 100, config=envpool)
+        make_run(tmp_path / "runs" / "gymnasium", "Hopper-v5", "constant", seed, [2000.0 + seed] * 100, config=cleanrl)
+        make_run(tmp_path / "runs" / "envpool", "Hopper-v5", "constant", seed, [2000.0 + 101 * seed] * 100,
+                 config=cleanrl | envpool)
+        make_run(tmp_path / "runs" / "envpool", "Walker2d-v5", "constant", seed, [950.0] * 100, config=envpool)
+    make_run(tmp_path / "runs" / "gymnasium", "Walker2d-v5", "constant", 1, [900.0] * 100)
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    rows = read_csv(out / "backends.csv")
+    assert rows[0] == ["task", "strategy", "seeds", "gymnasium, each seed", "EnvPool, each seed", "gymnasium",
+                       "EnvPool", "Welch p", "agrees"]
+    assert rows[1] == ["Pendulum-v1", "constant", "1, 2, 3", "101.0, 102.0, 103.0", "111.0, 112.0, 113.0",
+                       "102.0 ± 1.0", "112.0 ± 1.0", "0.00", "✗"]
+    hopper = rows[2]
+    assert hopper[:5] == ["Hopper-v5__cleanrl", "constant", "1, 2, 3", "2001.0, 2002.0, 2003.0",
+                          "2101.0, 2202.0, 2303.0"]
+    p_value = stats.ttest_ind([2101, 2202, 2303], [2001, 2002, 2003], equal_var=False).pvalue
+    assert hopper[7:] == [f"{p_value:.2f}", "≈" if p_value >= 0.05 else "✗"] and p_value >= 0.05
+    assert rows[3] == ["Walker2d-v5", "constant", "1", "900.0", "950.0", "900.0", "950.0", "—", ""]
+    assert len(rows) == 4  # the EnvPool seeds without a gymnasium twin are left out
+
+
 def test_the_mujoco_study_is_compared_across_the_settings_its_robots_run_at(tmp_path):
     """Hopper-v5 runs at CleanRL's settings and the other robots at the Zoo's: the MuJoCo study's probability of
     improvement pools them; the study's own table leaves the robots that extend it out."""
