@@ -73,7 +73,7 @@ def test_a_new_task(registries, tmp_path, cli):
 
 
 @pytest.mark.parametrize("page, section, least", [("README.md", ("## Results", "## Changing the method"), 1),
-                                                  ("results/README.md", ("## The headline", None), 3)])
+                                                  ("results/README.md", ("## The headline", None), 2)])
 def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_path):
     """Every table of the README's Results section and of results/README.md is, to the letter, the file of
     results/report it names (as git holds it), and report.py --readme is what puts it there."""
@@ -144,7 +144,7 @@ def test_every_number_of_a_reading_is_a_figure_of_the_committed_report(page, sta
 def test_results_readme_is_a_page_a_person_reads():
     page = shown((ROOT / "results" / "README.md").read_text())
     assert len(page.encode()) <= 25 * 1024
-    assert page.count("\n| task |") == 3  # the headline, the machines and published PPO; the rest are linked
+    assert page.count("\n| task |") == 2  # the headline and published PPO; the rest, the machines too, are linked
     for link in re.findall(r"\]\((report/[\w./-]+)\)", page):
         assert (ROOT / "results" / link).exists(), link
 
