@@ -526,10 +526,12 @@ def make_vec_env(args, num_envs: int, vector_env: str = "sync", sub_envs: list[g
     return VecNormalize(vec_env, args.gamma) if args.normalize else vec_env
 
 
-# The tasks that --env-backend envpool runs: those whose EnvPool env was checked step by step against gymnasium's
-# (tests/test_envpool.py). LunarLanderContinuous, BipedalWalker and CarRacing have EnvPool envs too, but Box2D's
-# state cannot be set, so they would need a learning check first.
-ENVPOOL_TASKS = ("CartPole-v1", "Pendulum-v1", "Acrobot-v1", "Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+# The tasks that --env-backend envpool runs: those whose EnvPool env steps as gymnasium's from the same state
+# (tests/test_envpool.py). EnvPool's Pendulum-v1 does not at top speed: it moves the angle by the speed before
+# clipping it to 8 (gymnasium's Pendulum-v0 did), where gymnasium's Pendulum-v1 clips first. LunarLanderContinuous,
+# BipedalWalker and CarRacing have EnvPool envs too, but Box2D's state cannot be set, so they would need a learning
+# check first.
+ENVPOOL_TASKS = ("CartPole-v1", "Acrobot-v1", "Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 
 
 def check_backend(args) -> None:
@@ -555,13 +557,19 @@ class EnvPoolVectorEnv(gym.vector.VectorEnv):
     EnvPool resets an ended env at the next step() by itself (a step whose action is ignored and whose reward is 0);
     resetting it at once, by its id, cancels that. EnvPool seeds env i with seed + i when the pool is made, as
     gymnasium's reset(seed=seed) seeds sub-env i, so a reset with a seed makes the pool anew. Its state cannot be
-    saved: a resumed run starts new episodes."""
+    saved: a resumed run starts new episodes.
+
+    EnvPool's gymnasium API reads terminated as done and not truncated, so an episode that ends by its own rule (a fall,
+    the goal) on the step its time limit falls reads as truncated only, where gymnasium's says both and the rollout
+    must not bootstrap. Such a step's rule is read again from a gymnasium env put in its final state."""
 
     def __init__(self, env_id: str, num_envs: int, max_episode_steps: int | None = None, time_feature: bool = False):
         import envpool
 
         limit = {"max_episode_steps": max_episode_steps} if max_episode_steps else {}
         self.make = lambda seed: envpool.make_gymnasium(env_id, num_envs=num_envs, seed=seed, **limit)
+        register(env_id)
+        self.rules = gym.make(env_spec(env_id)).unwrapped
         self.pool, self.num_envs, self.time_feature = self.make(0), num_envs, time_feature
         self.max_steps = self.pool.spec.config.max_episode_steps
         space = time_feature_space(self.pool.observation_space) if time_feature else self.pool.observation_space
@@ -587,6 +595,8 @@ class EnvPoolVectorEnv(gym.vector.VectorEnv):
     def step(self, actions):
         obs, rewards, terminations, truncations, info = self.pool.step(np.asarray(actions))
         rewards = rewards.astype(np.float64)  # as gymnasium's vector envs return them
+        for i in np.flatnonzero(truncations):
+            terminations[i] = ends_by_rule(self.rules, obs[i])
         self.returns += rewards
         self.lengths += 1
         obs, infos = self.observations(obs, info["elapsed_step"]), {}
@@ -606,6 +616,33 @@ class EnvPoolVectorEnv(gym.vector.VectorEnv):
 
     def close_extras(self, **kwargs):
         self.pool.close()
+
+
+def set_state_from_observation(env: gym.Env, obs: np.ndarray) -> None:
+    """Put the unwrapped gymnasium env of a task that EnvPool runs in the state its observation `obs` shows."""
+    env_id = env.spec.id
+    if env_id == "CartPole-v1":
+        env.state = obs.astype(np.float64)
+    elif env_id == "Pendulum-v1":
+        env.state = np.array([np.arctan2(obs[1], obs[0]), obs[2]], np.float64)
+    elif env_id == "Acrobot-v1":
+        env.state = np.array([np.arctan2(obs[1], obs[0]), np.arctan2(obs[3], obs[2]), obs[4], obs[5]], np.float64)
+    else:  # MuJoCo: the observation leaves out the x position, which no reward or termination reads
+        nq = env.model.nq
+        env.set_state(np.concatenate([[0.0], obs[:nq - 1]]), obs[nq - 1:])
+
+
+def ends_by_rule(env: gym.Env, obs: np.ndarray) -> bool:
+    """Whether the unwrapped gymnasium env `env` ends its episode, time limits aside, in the state `obs` shows."""
+    set_state_from_observation(env, obs)
+    if env.spec.id == "CartPole-v1":  # CartPole-v1's step() tests these bounds
+        x, _, theta, _ = env.state
+        return bool(abs(x) > env.x_threshold or abs(theta) > env.theta_threshold_radians)
+    if env.spec.id == "Acrobot-v1":
+        return bool(env._terminal())
+    # Hopper's and Walker2d's health (HalfCheetah and Pendulum never end). Hopper's also bounds the velocities by
+    # 100, which its observation clips to 10: a velocity that large is out of its reach here.
+    return getattr(env, "_terminate_when_unhealthy", False) and not env.is_healthy
 
 
 def base_vector_env(vec_env):

@@ -17,22 +17,8 @@ from conftest import checkpoint_step, finish, start, wait_until
 envpool = pytest.importorskip("envpool")
 
 
-def gymnasium_state(env_id: str, env: gym.Env, obs: np.ndarray) -> None:
-    """Put gymnasium's env in the state that EnvPool's observation `obs` shows."""
-    inner = env.unwrapped
-    if env_id == "CartPole-v1":
-        inner.state = obs.astype(np.float64)
-    elif env_id == "Pendulum-v1":
-        inner.state = np.array([np.arctan2(obs[1], obs[0]), obs[2]], np.float64)
-    elif env_id == "Acrobot-v1":
-        inner.state = np.array([np.arctan2(obs[1], obs[0]), np.arctan2(obs[3], obs[2]), obs[4], obs[5]], np.float64)
-    else:  # MuJoCo: the observation leaves out the x position, which no reward or termination reads
-        nq = inner.model.nq
-        inner.set_state(np.concatenate([[0.0], obs[:nq - 1]]), obs[nq - 1:])
-
-
-@pytest.mark.parametrize("env_id, steps", [("CartPole-v1", None), ("Pendulum-v1", None), ("Acrobot-v1", None),
-                                           ("Hopper-v5", None), ("Walker2d-v5", None), ("HalfCheetah-v5", 20)])
+@pytest.mark.parametrize("env_id, steps", [("CartPole-v1", None), ("Acrobot-v1", None), ("Hopper-v5", None),
+                                           ("Walker2d-v5", None), ("HalfCheetah-v5", 20)])
 def test_envpool_steps_as_gymnasium_from_the_same_state(env_id, steps):
     # checked until the episode ends (or for 20 steps on HalfCheetah, whose chaotic dynamics amplify rounding)
     pool = envpool.make_gymnasium(env_id, num_envs=1, seed=3)
@@ -40,7 +26,7 @@ def test_envpool_steps_as_gymnasium_from_the_same_state(env_id, steps):
     env = gym.make(env_id)
     obs, _ = pool.reset()
     env.reset(seed=3)
-    gymnasium_state(env_id, env, obs[0])
+    envs.set_state_from_observation(env.unwrapped, obs[0])
     env.action_space.seed(3)
     float64 = obs.dtype == np.float64
     for step in range(steps or env.spec.max_episode_steps):
@@ -56,6 +42,36 @@ def test_envpool_steps_as_gymnasium_from_the_same_state(env_id, steps):
         if terminated[0] or truncated[0]:
             break
     assert steps is None or step == steps - 1
+
+
+def test_envpool_pendulum_moves_by_the_speed_before_its_clip():
+    # Why --env-backend envpool does not run Pendulum-v1: full torque along the swing spins the pendulum up to its top
+    # speed of 8, where EnvPool's angle moves by the unclipped speed and gymnasium's by the clipped one.
+    pool = envpool.make_gymnasium("Pendulum-v1", num_envs=1, seed=3)
+    env = gym.make("Pendulum-v1")
+    obs, _ = pool.reset()
+    env.reset(seed=3)
+    envs.set_state_from_observation(env.unwrapped, obs[0])
+    for step in range(200):
+        torque = np.float32(2.0 if obs[0][2] >= 0 else -2.0)
+        obs, *_ = pool.step(np.array([[torque]]))
+        expected_obs, *_ = env.step(np.array([torque]))
+        if abs(expected_obs[2]) == 8.0:
+            break
+        np.testing.assert_allclose(obs[0], expected_obs, rtol=1e-5, atol=1e-5, err_msg=f"step {step}")
+    assert abs(obs[0][2]) == 8.0 and np.abs(obs[0][:2] - expected_obs[:2]).max() > 1e-3, step
+
+
+@pytest.mark.parametrize("env_id, ended, going_on", [
+    ("Acrobot-v1", [-1.0, 0.0, 1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 1.0, 0.0, 0.0, 0.0]),  # the tip above the bar; hanging
+    ("CartPole-v1", [2.5, 0.0, 0.0, 0.0], [2.3, 0.0, 0.2, 0.0]),  # off the track; within it, the pole under 12°
+    ("Hopper-v5", [0.6] + [0.0] * 10, [1.25] + [0.0] * 10)])  # fallen below 0.7; standing
+def test_an_episodes_own_end_is_read_from_gymnasiums_rule(env_id, ended, going_on):
+    envs.register(env_id)
+    env = gym.make(env_id).unwrapped
+    assert envs.ends_by_rule(env, np.array(ended)) and not envs.ends_by_rule(env, np.array(going_on))
+    envs.register("HalfCheetah-v5")
+    assert not envs.ends_by_rule(gym.make("HalfCheetah-v5").unwrapped, np.zeros(17))  # it has no end of its own
 
 
 def vector_env(env_id, **settings):
@@ -82,16 +98,54 @@ def test_an_ended_episode_resets_in_the_same_step_with_its_final_observation_and
 
 
 def test_truncations_stay_apart_and_the_time_feature_counts_down():
-    vec_env, obs = vector_env("Pendulum-v1", max_episode_steps=10, time_feature=True)
-    assert obs.shape == (3, 4) and np.all(obs[:, -1] == 1.0)
+    vec_env, obs = vector_env("HalfCheetah-v5", max_episode_steps=10, time_feature=True)
+    assert obs.shape == (3, 18) and np.all(obs[:, -1] == 1.0)
     for step in range(1, 11):
-        obs, _, terminations, truncations, infos = vec_env.step(np.zeros((3, 1), np.float32))
+        obs, _, terminations, truncations, infos = vec_env.step(np.zeros((3, 6), np.float32))
         if step < 10:
             np.testing.assert_allclose(obs[:, -1], 1.0 - step / 10)
     assert not terminations.any() and truncations.all()
     assert np.all(obs[:, -1] == 1.0)  # the new episodes' first observations
     assert all(final[-1] == 0.0 for final in infos["final_obs"])  # the ended episodes' last ones: no time left
     assert [length for _, _, length in envs.finished_episodes(infos)] == [10, 10, 10]
+
+
+@pytest.mark.parametrize("env_id", ["Walker2d-v5", "Hopper-v5", "CartPole-v1"])
+def test_the_adapter_steps_as_gymnasiums_vector_env_through_resets(env_id):
+    # Both vector envs in lockstep, gymnasium's sub-envs put in EnvPool's state at every reset. A time limit of 25
+    # steps makes truncations beside the terminations, some on one step: terminated, not bootstrapped.
+    args = ppo_clip.Args(env_id=env_id, max_episode_steps=25)
+    pool_env = envs.make_vec_env(args, 3, backend="envpool")
+    gym_env = envs.make_vec_env(args, 3)
+    obs, _ = pool_env.reset(seed=7)
+    gym_env.reset(seed=7)
+    for i, sub_env in enumerate(gym_env.envs):
+        envs.set_state_from_observation(sub_env.unwrapped, obs[i])
+    gym_env.action_space.seed(7)
+    atol = 1e-9 if obs.dtype == np.float64 else 1e-3  # a state rebuilt from float32 observations drifts in an episode
+    ended = {"terminated": 0, "truncated": 0, "both": 0}
+    for step in range(300):
+        actions = gym_env.action_space.sample()
+        obs, rewards, terminations, truncations, infos = pool_env.step(actions)
+        expected_obs, expected_rewards, expected_terminations, expected_truncations, expected_infos = (
+            gym_env.step(actions))
+        assert np.array_equal(terminations, expected_terminations), step
+        assert np.array_equal(truncations, expected_truncations), step
+        np.testing.assert_allclose(rewards, expected_rewards, rtol=1e-6, atol=1e-6, err_msg=f"step {step}")
+        done = terminations | truncations
+        np.testing.assert_allclose(obs[~done], expected_obs[~done], rtol=0, atol=atol, err_msg=f"step {step}")
+        for i in np.flatnonzero(done):
+            np.testing.assert_allclose(infos["final_obs"][i], expected_infos["final_obs"][i], rtol=0, atol=atol)
+            envs.set_state_from_observation(gym_env.envs[i].unwrapped, obs[i])  # EnvPool's next episode
+        episodes, expected_episodes = envs.finished_episodes(infos), envs.finished_episodes(expected_infos)
+        assert [(i, length) for i, _, length in episodes] == [(i, length) for i, _, length in expected_episodes]
+        for (_, ret, _), (_, expected_ret, _) in zip(episodes, expected_episodes, strict=True):
+            assert ret == pytest.approx(expected_ret, rel=1e-6, abs=1e-5)
+        ended["terminated"] += terminations.sum()
+        ended["truncated"] += truncations.sum()
+        ended["both"] += (terminations & truncations).sum()
+    assert ended["truncated"] >= 3, ended
+    assert ended["terminated"] >= 3 and ended["both"] >= 1, ended
 
 
 def test_normalisation_wraps_envpool_as_gymnasium(tmp_path):
@@ -114,7 +168,7 @@ def test_an_envpool_run_is_a_variant_of_its_own(tmp_path, cli, monkeypatch):
         runs.NO_BOOTSTRAP_SUFFIX + runs.ENVPOOL_SUFFIX)
 
 
-@pytest.mark.parametrize("env_id", ["HopperBulletEnv-v0", "LunarLanderContinuous-v3", "CarRacing-v3"])
+@pytest.mark.parametrize("env_id", ["HopperBulletEnv-v0", "LunarLanderContinuous-v3", "CarRacing-v3", "Pendulum-v1"])
 def test_a_task_envpool_does_not_run_here_is_one_line(env_id, tmp_path, cli):
     code, _, err = cli("--env-id", env_id, "--env-backend", "envpool", "--run-dir", tmp_path / "run")
     assert code == 2 and err.count("\n") == 1 and f"not {env_id}; use --env-backend gymnasium" in err
@@ -124,7 +178,7 @@ def test_a_task_envpool_does_not_run_here_is_one_line(env_id, tmp_path, cli):
 @pytest.mark.slow
 def test_a_resumed_envpool_run_starts_new_episodes_and_ends_at_its_budget(tmp_path):
     run_dir = tmp_path / "run"
-    args = ["--env-id", "Pendulum-v1", "--env-backend", "envpool", "--num-steps", "64", "--update-epochs", "2",
+    args = ["--env-id", "Acrobot-v1", "--env-backend", "envpool", "--num-steps", "64", "--update-epochs", "2",
             "--total-timesteps", "6144", "--checkpoint-interval", "0", "--run-dir", run_dir]
     process = start(*args)
     wait_until(lambda: checkpoint_step(run_dir) >= 1024, process)
