@@ -619,7 +619,7 @@ class EnvPoolVectorEnv(gym.vector.VectorEnv):
 
 
 def set_state_from_observation(env: gym.Env, obs: np.ndarray) -> None:
-    """Put the unwrapped gymnasium env of a task that EnvPool runs in the state its observation `obs` shows."""
+    """Put the unwrapped gymnasium env of a task of ENVPOOL_TASKS, or Pendulum-v1, in the state `obs` shows."""
     env_id = env.spec.id
     if env_id == "CartPole-v1":
         env.state = obs.astype(np.float64)
@@ -640,8 +640,8 @@ def ends_by_rule(env: gym.Env, obs: np.ndarray) -> bool:
         return bool(abs(x) > env.x_threshold or abs(theta) > env.theta_threshold_radians)
     if env.spec.id == "Acrobot-v1":
         return bool(env._terminal())
-    # Hopper's and Walker2d's health (HalfCheetah and Pendulum never end). Hopper's also bounds the velocities by
-    # 100, which its observation clips to 10: a velocity that large is out of its reach here.
+    # Hopper's and Walker2d's health (HalfCheetah never ends). Hopper's also bounds the velocities by 100, which its
+    # observation clips to 10: a velocity that large is out of its reach here.
     return getattr(env, "_terminate_when_unhealthy", False) and not env.is_healthy
 
 
