@@ -616,6 +616,7 @@ class EnvPoolVectorEnv(gym.vector.VectorEnv):
 
     def close_extras(self, **kwargs):
         self.pool.close()
+        self.rules.close()
 
 
 def set_state_from_observation(env: gym.Env, obs: np.ndarray) -> None:

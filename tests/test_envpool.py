@@ -70,8 +70,11 @@ def test_an_episodes_own_end_is_read_from_gymnasiums_rule(env_id, ended, going_o
     envs.register(env_id)
     env = gym.make(env_id).unwrapped
     assert envs.ends_by_rule(env, np.array(ended)) and not envs.ends_by_rule(env, np.array(going_on))
+
+
+def test_halfcheetah_has_no_end_of_its_own():
     envs.register("HalfCheetah-v5")
-    assert not envs.ends_by_rule(gym.make("HalfCheetah-v5").unwrapped, np.zeros(17))  # it has no end of its own
+    assert not envs.ends_by_rule(gym.make("HalfCheetah-v5").unwrapped, np.zeros(17))
 
 
 def vector_env(env_id, **settings):
