@@ -6,6 +6,8 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +27,14 @@ VARIANT_TITLES = {NO_BOOTSTRAP_SUFFIX: ("time limits as terminations, as the stu
                   ENVPOOL_SUFFIX: ("EnvPool's envs", "EnvPool"),
                   "__cleanrl": ("CleanRL's settings (--settings cleanrl)", "CleanRL's settings")}
 DEFAULT_TITLE = "time limits bootstrapped (the default)"
+
+
+def grid_seeds(cell_seeds: Iterable[Iterable[int]]) -> frozenset[int]:
+    """The seeds of a variant's grid: the seed set that most of its (task, strategy) cells were run with (a tie: the
+    larger set). A check's extra seeds of a few cells are not the grid's: the others do not miss them, and a
+    probability of improvement leaves them out."""
+    counts = Counter(frozenset(seeds) for seeds in cell_seeds)
+    return max(counts, key=lambda seeds: (counts[seeds], len(seeds), sorted(seeds)))
 
 
 def variant_parts(variant: str) -> list[str]:
@@ -123,7 +133,11 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
                                 config.get("clip_lower"), lengths.astype(int), config.get("max_episode_steps")))
     for variant in sorted({key[3] for key in keys}):
         variant_keys = {key for key in keys if key[3] == variant}
-        envs, schedules, seeds = ({key[i] for key in variant_keys} for i in range(3))
+        cells = {}
+        for env_id, schedule, seed, _ in variant_keys:
+            cells.setdefault((env_id, schedule), set()).add(seed)
+        envs, schedules = ({cell[i] for cell in cells} for i in range(2))
+        seeds = grid_seeds(cells.values())
         for key in sorted(set(itertools.product(envs, schedules, seeds, [variant])) - variant_keys):
             problems.append(f"missing: {key[0]} {key[1]} seed {key[2]}{variant}")
     return runs, problems

@@ -21,13 +21,13 @@ ROBOT_STUDIES = {"mujoco_study": MUJOCO_STUDY,
 
 
 def study_cells(variants: list[Variant], study: dict[str, str]) -> tuple[dict, list[str]] | None:
-    """Metric II of every (task, strategy) of `study`, each from its task's variant, and the strategies; None unless
-    every task has every strategy of its variant at one seed count of at least MIN_SEEDS."""
+    """Metric II of every (task, strategy) of `study` on the grid's seeds of its task's variant, and the strategies;
+    None unless every task has every strategy of its variant at one seed count of at least MIN_SEEDS."""
     by_suffix = {variant.suffix: variant for variant in variants}
     if any(suffix not in by_suffix for suffix in study.values()):
         return None
     schedules = by_suffix[next(iter(study.values()))].schedules
-    cells = {(env_id, schedule): by_suffix[suffix].cells["II"].get((env_id, schedule))
+    cells = {(env_id, schedule): by_suffix[suffix].grid_values("II", env_id, schedule)
              for env_id, suffix in study.items() for schedule in schedules}
     counts = {len(values) if values is not None else 0 for values in cells.values()}
     if BASELINE not in schedules or len(schedules) < 2 or len(counts) != 1 or counts.pop() < MIN_SEEDS:

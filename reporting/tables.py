@@ -28,6 +28,7 @@ from reporting.finished import (
     FinishedRun,
     Reference,
     ReportError,
+    grid_seeds,
     ordered_tasks,
     variant_parts,
 )
@@ -60,10 +61,19 @@ class Variant:
     title: str
     references: list[Reference]
     cells: dict = field(init=False)  # metric label → (task, strategy) → the metric of each seed
+    seeds: frozenset[int] = field(init=False)  # the grid's (finished.grid_seeds)
 
     def __post_init__(self):
         self.cells = {label: per_cell(self.runs, metric) for label, metric in METRICS.items()}
-        self.most_seeds = max(len(values) for values in self.cells["I"].values())
+        self.cell_seeds = per_cell(self.runs, "seed")
+        self.seeds = grid_seeds(seeds.tolist() for seeds in self.cell_seeds.values())
+
+    def grid_values(self, label: str, env_id: str, schedule: str) -> np.ndarray | None:
+        """The cell's metric on the grid's seeds alone, in seed order; None unless it has every one of them."""
+        seeds = self.cell_seeds.get((env_id, schedule))
+        if seeds is None or not self.seeds <= set(seeds.tolist()):
+            return None
+        return self.cells[label][(env_id, schedule)][np.isin(seeds, sorted(self.seeds))]
 
     def runs_of(self, env_id: str, schedule: str) -> list[FinishedRun]:
         """The task's runs of the strategy, by seed."""
@@ -71,8 +81,8 @@ class Variant:
                       key=lambda run: run.seed)
 
     def seed_note(self, count: int) -> str:
-        """'n=COUNT' where the count is below the most, or too few for a mark; else ''."""
-        return f"n={count}" if count < max(self.most_seeds, MIN_SEEDS) else ""
+        """'n=COUNT' where the count is not the grid's, or too few for a mark; else ''."""
+        return f"n={count}" if count != len(self.seeds) or count < MIN_SEEDS else ""
 
     def ours(self, values: np.ndarray, seed_note: bool = True) -> str:
         """Mean ± std over seeds, with its seed note (unless `seed_note` is False: the caller gives it)."""
@@ -267,10 +277,12 @@ def improvement_rows(estimates: dict) -> list[list[str]]:
 
 
 def improvement_tables(variant: Variant) -> list[str]:
-    """P(improves on constant) over the study's tasks with the most seeds, and over each of its task groups' share of
-    them (the groups that extend the study have theirs in reporting/robots.py, across variants)."""
-    tasks = [env_id for env_id in variant.envs if variant.most_seeds >= MIN_SEEDS and env_id in study_tasks()
-             and all(len(variant.cells["II"].get((env_id, s), ())) == variant.most_seeds for s in variant.schedules)]
+    """P(improves on constant) over the study's tasks with every strategy on the grid's seeds (a check's extra seeds
+    left out), and over each of its task groups' share of them (the groups that extend the study have theirs in
+    reporting/robots.py, across variants)."""
+    cells = {(env_id, s): variant.grid_values("II", env_id, s) for env_id in variant.envs for s in variant.schedules}
+    tasks = [env_id for env_id in variant.envs if len(variant.seeds) >= MIN_SEEDS and env_id in study_tasks()
+             and all(cells[(env_id, s)] is not None for s in variant.schedules)]
     if not tasks or BASELINE not in variant.schedules or len(variant.schedules) < 2:
         return []
     sets = {"": tasks, **{f"_{group}": [env_id for env_id in tasks if env_id in members]
@@ -279,7 +291,7 @@ def improvement_tables(variant: Variant) -> list[str]:
     for name, subset in sets.items():
         if not subset or (name and subset == tasks):
             continue
-        estimates = probability_of_improvement(variant.cells["II"], subset, variant.schedules)
+        estimates = probability_of_improvement(cells, subset, variant.schedules)
         sections.append(variant.write(f"improvement{name}", IMPROVEMENT_HEADER, improvement_rows(estimates),
                                       f"Probability that a run of the strategy has a higher Metric II than a run of "
                                       f"{BASELINE} on the same task", f"rliable's, the mean over {', '.join(subset)}, "

@@ -571,6 +571,30 @@ def test_the_mujoco_study_is_compared_across_the_settings_its_robots_run_at(tmp_
         [schedule, "1.00"] for schedule in SCHEDULES if schedule != "constant"]
 
 
+def test_a_checks_extra_seeds_join_their_cell_and_leave_the_grid_as_it_is(tmp_path):
+    """A backend check's seeds 4-5 of Walker2d-v5 constant beside a 3-seed grid: their cell is over 5 seeds and says
+    so; the grid's other cells carry no seed note and miss nothing, and the probabilities of improvement are over the
+    grid's seeds (the extra seeds, far above every other run, would pull every strategy's below 1)."""
+    for (env_id, config), (rank, schedule), seed in itertools.product(
+            [("CartPole-v1", {}), ("Hopper-v5", {"settings": "cleanrl"}), ("Walker2d-v5", {}),
+             ("HalfCheetah-v5", {})], enumerate(SCHEDULES), (1, 2, 3)):
+        make_run(tmp_path / "runs", env_id, schedule, seed, [rank * 10.0 + seed] * 100, config=config)
+    for seed in (4, 5):
+        make_run(tmp_path / "runs", "Walker2d-v5", "constant", seed, [1000.0 + seed] * 100)
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    rows = {row[0]: row[1:] for row in read_csv(out / "metric_II.csv")}
+    assert rows["Walker2d-v5"][0] == f"{np.mean([1, 2, 3, 1004, 1005]):.1f} ± " \
+        f"{np.std([1, 2, 3, 1004, 1005], ddof=1):.1f} (n=5)"
+    assert rows["Walker2d-v5"][1] == "12.0 ± 1.0" and rows["CartPole-v1"][0] == "2.0 ± 1.0"
+    assert "### Missing or incomplete runs\n\n- none" in (out / "report.md").read_text()
+    for name in ("improvement", "improvement_mujoco_study"):
+        assert [row[:2] for row in read_csv(out / f"{name}.csv")[1:]] == [
+            [schedule, "1.00"] for schedule in SCHEDULES if schedule != "constant"]
+    welch = {(row[0], row[1]): row[2] for row in read_csv(out / "welch_ci.csv")[1:]}
+    assert welch[("Walker2d-v5", "linear")] == f"{12.0 - np.mean([1, 2, 3, 1004, 1005]):.1f}"  # over all 5
+
+
 def test_published_ppo_sits_beside_our_constant_runs(tmp_path):
     for seed, (evaluation, level) in enumerate([(1028.6, 400.0), (26.9, 60.0)], start=1):
         run_dir = make_run(tmp_path / "runs", "Hopper-v5", "constant", seed, [level] * 100, summary=True)
