@@ -61,6 +61,7 @@ class Variant:
     title: str
     references: list[Reference]
     cells: dict = field(init=False)  # metric label → (task, strategy) → the metric of each seed
+    cell_seeds: dict = field(init=False)  # (task, strategy) → its seeds, in order
     seeds: frozenset[int] = field(init=False)  # the grid's (finished.grid_seeds)
 
     def __post_init__(self):
