@@ -18,6 +18,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
     metric_I_vs_REF, ...      with --reference: ours beside the reference's cell ("—" if it has none), and a mark
     best_counts               per strategy and metric: in how many tasks it had the best mean (of those where every
                               strategy ran; a tie counts for each tied strategy)
+    order                     per task where every strategy ran: the strategies ranked by their Metric II mean,
+                              beside the article's ranking (its Table III) and whether the two are the same
     threshold                 per task × strategy: how many runs the mean of 100 consecutive training episodes takes
                               to the task's threshold (THRESHOLDS, else gymnasium's reward_threshold), and when
     welch_ci                  95% Welch t interval of Metric II(strategy) − Metric II(constant), per task

@@ -196,6 +196,29 @@ def best_count_table(variant: Variant) -> list[str]:
                           "strategy ran; a tie counts for each tied strategy")]
 
 
+def ranked(means: dict[str, float]) -> str:
+    """The strategies by their means, highest first: "a > b = c" where b's and c's means are equal."""
+    order = sorted(means, key=lambda schedule: -means[schedule])  # a stable sort: equal means keep the grid's order
+    return order[0] + "".join((" = " if np.isclose(means[before], means[after]) else " > ") + after
+                              for before, after in itertools.pairwise(order))
+
+
+def order_table(variant: Variant) -> list[str]:
+    """Per task where every strategy ran: the strategies ranked by their Metric II mean, beside the article's ranking
+    by its Table III where it has all of them, so that a reading's "the order holds" is the table's."""
+    article = next((reference for reference in variant.references if reference.name == "article"), None)
+    cells, rows = variant.cells["II"], []
+    for env_id in (e for e in variant.envs if all((e, s) in cells for s in variant.schedules)):
+        ours = ranked({s: cells[(env_id, s)].mean() for s in variant.schedules})
+        reference = {s: article.cells.get(("II", env_id, s)) for s in variant.schedules} if article else {}
+        theirs = ranked({s: cell[0] for s, cell in reference.items()}) if reference and all(reference.values()) else "—"
+        rows.append([env_id, span([len(cells[(env_id, s)]) for s in variant.schedules]), ours, theirs,
+                     "—" if theirs == "—" else "yes" if ours == theirs else "no"])
+    return [variant.write("order", ["task", "seeds", "ours", "the article's", "same order"], rows,
+                          "The strategies ranked by their Metric II mean", "highest first, = where two means are "
+                          "equal; the tasks where every strategy ran")] if rows else []
+
+
 def registered_spec(env_id: str) -> gym.envs.registration.EnvSpec | None:
     """gymnasium's spec of the task (None: not registered here, or its package is missing)."""
     try:
@@ -519,6 +542,6 @@ def compute_table(variant: Variant) -> list[str]:
 
 
 TABLES: tuple[Callable[[Variant], list[str]], ...] = (metric_tables, reference_tables, threshold_table,
-                                                      best_count_table, welch_table, improvement_tables,
-                                                      movavg_table, power_table, seed_ranges_table,
-                                                      compute_table)
+                                                      best_count_table, order_table, welch_table,
+                                                      improvement_tables, movavg_table, power_table,
+                                                      seed_ranges_table, compute_table)

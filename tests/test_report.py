@@ -710,3 +710,26 @@ def test_twins_part_where_their_episodes_first_differ_and_the_study_variant_lear
                     ["CartPole-v1", "constant", "2", "", "", "1.0000", "0.0000", "0.0000", "not recorded"]]
     assert ("| CartPole-v1 | constant | 2 | 0.30 | 1.0×–1.3× | -205.0 to 0.0 | 0.0 | not recorded |"
             in (tmp_path / "out" / "twins.md").read_text())
+
+
+def test_order_table_ranks_the_strategies_beside_the_articles_ranking(tmp_path):
+    # CartPole: ours constant 100 > zshape 90 = linear 90, the article's constant > linear > zshape.
+    # Acrobot: the same order on both sides. Hopper-v5: no article cells. Pendulum: zshape never ran, so no row.
+    for seed, offset in zip(SEEDS, OFFSETS, strict=True):
+        for env_id, levels in (("CartPole-v1", (100.0, 90.0, 90.0)), ("Acrobot-v1", (-80.0, -90.0, -85.0)),
+                               ("Hopper-v5", (1000.0, 1200.0, 900.0)), ("Pendulum-v1", (-150.0, -160.0, None))):
+            for schedule, level in zip(("constant", "linear", "zshape"), levels, strict=True):
+                if level is not None and (env_id, seed) != ("Hopper-v5", 5):
+                    make_run(tmp_path, env_id, schedule, seed, synthetic_returns(level, offset), summary=True)
+    (tmp_path / "ref.tsv").write_text(REFERENCE_HEADER + "".join(
+        f"article\tII\t{env}\t{env}\t{strategy}\t{mean}\t1.0\t5\tseeds\n" for env, strategy, mean in (
+            ("CartPole-v1", "constant", 100.0), ("CartPole-v1", "linear", 95.0), ("CartPole-v1", "zshape", 92.0),
+            ("Acrobot-v1", "constant", -81.0), ("Acrobot-v1", "linear", -95.0), ("Acrobot-v1", "zshape", -84.0))))
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path), "--out", str(out), "--reference", str(tmp_path / "ref.tsv")]) == 0
+    header, *rows = read_csv(out / "order.csv")
+    assert header == ["task", "seeds", "ours", "the article's", "same order"]
+    assert rows == [["CartPole-v1", "5", "constant > linear = zshape", "constant > linear > zshape", "no"],
+                    ["Acrobot-v1", "5", "constant > zshape > linear", "constant > zshape > linear", "yes"],
+                    ["Hopper-v5", "4", "linear > constant > zshape", "—", "—"]]
+    assert report.table_cell(out, "order", "Acrobot-v1", "ours") == "constant > zshape > linear"
