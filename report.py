@@ -28,7 +28,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               share; improvement_mujoco_study and _robots: over the MuJoCo robots, each at its
                               study's settings (reporting/robots.py), and over those with the PyBullet robots
     movavg                    movavg's ε as its runs used it: the first update at its floor ε_lb, the share of updates
-                              there, ε at the end and its highest after the floor (per task over seeds; per run in CSV)
+                              there and at its ceiling ε_ub, ε at the end and its highest after the floor (per task
+                              over seeds; per run in CSV)
     power                     per task × strategy: the article's Metric II gap to constant (its Table III), our pooled
                               std, a 5%-level t-test's power at our seeds and the seeds a side that 80% needs
     seed_ranges               per task × strategy, the range over seeds of Metric II, of the 100-episode mean at T/2,

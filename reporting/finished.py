@@ -76,6 +76,7 @@ class FinishedRun:
     clip_lower: float | None = None  # movavg's floor ε_lb (config.json's clip_lower)
     lengths: np.ndarray = field(default_factory=lambda: np.zeros(0))  # each training episode's length
     time_limit: int | None = None  # config.json's max_episode_steps (None: the env's registered one)
+    clip_upper: float | None = None  # movavg's ceiling ε_ub (config.json's clip_upper; None: ε0)
 
     @property
     def metric_one(self) -> float:
@@ -130,7 +131,8 @@ def load_runs(runs_dir: Path) -> tuple[list[FinishedRun], list[str]]:
         runs.append(FinishedRun(*key[:3], int(config["total_timesteps"]), steps.astype(int), returns, run_dir,
                                 key[3], summary.get("train_seconds", float("nan")), clip_steps, clip_ranges,
                                 config.get("clip_init", FinishedRun.clip_init), summary.get("sessions"), evaluation,
-                                config.get("clip_lower"), lengths.astype(int), config.get("max_episode_steps")))
+                                config.get("clip_lower"), lengths.astype(int), config.get("max_episode_steps"),
+                                config.get("clip_upper")))
     for variant in sorted({key[3] for key in keys}):
         variant_keys = {key for key in keys if key[3] == variant}
         cells = {}

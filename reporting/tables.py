@@ -434,30 +434,36 @@ def span(values, form: str = "{:g}") -> str:
 
 def movavg_table(variant: Variant) -> list[str]:
     """movavg's ε as its runs used it (updates.csv): when it first sits at its floor ε_lb, for what share of the
-    updates, where it ends, and how high it climbs after the floor; per task the range over seeds, per run in the
-    CSV."""
+    updates, for what share at its ceiling ε_ub (where it is a constant ε0 unless --clip-upper), where it ends, and
+    how high it climbs after the floor; per task the range over seeds, per run in the CSV."""
     runs = sorted((run for run in variant.runs if run.schedule == "movavg" and len(run.clip_ranges)),
                   key=lambda run: (variant.envs.index(run.env_id), run.seed))
     header = ["task", "seeds", "floor", "at the floor", "first update at the floor", "share of updates at the floor",
-              "ε at the end", "highest ε after the floor"]
+              "share of updates at the ceiling", "ε at the end", "highest ε after the floor"]
     csv_rows, per_task = [["task", "seed", "floor", "updates", "first update at the floor",
-                           "share of updates at the floor", "ε at the end", "highest ε after the floor"]], {}
+                           "share of updates at the floor", "share of updates at the ceiling", "ε at the end",
+                           "highest ε after the floor"]], {}
     for run in runs:
         floor = run.clip_lower if run.clip_lower is not None else min(0.1, run.clip_init / 2)
-        at_floor = np.isclose(run.clip_ranges, floor, rtol=0, atol=1e-9)  # clamped: exactly the floor
+        ceiling = run.clip_upper if run.clip_upper is not None else run.clip_init
+        at_floor, at_ceiling = (np.isclose(run.clip_ranges, bound, rtol=0, atol=1e-9)  # clamped: exactly the bound
+                                for bound in (floor, ceiling))
         first = int(np.argmax(at_floor)) + 1 if at_floor.any() else None
         highest = float(run.clip_ranges[first - 1:].max()) if first else float("nan")
-        per_task.setdefault(run.env_id, []).append((floor, first, at_floor.mean(), run.clip_ranges[-1], highest))
+        per_task.setdefault(run.env_id, []).append((floor, first, at_floor.mean(), at_ceiling.mean(),
+                                                    run.clip_ranges[-1], highest))
         csv_rows.append([run.env_id, str(run.seed), f"{floor:g}", str(len(run.clip_ranges)), str(first or ""),
-                         f"{at_floor.mean():.3f}", f"{run.clip_ranges[-1]:.3f}", f"{highest:.3f}" if first else ""])
+                         f"{at_floor.mean():.3f}", f"{at_ceiling.mean():.3f}", f"{run.clip_ranges[-1]:.3f}",
+                         f"{highest:.3f}" if first else ""])
     rows = []
     for env_id, seeds in per_task.items():
         floored = [seed for seed in seeds if seed[1] is not None]
         rows.append([env_id, str(len(seeds)), span([seed[0] for seed in seeds]), f"{len(floored)}/{len(seeds)}",
                      span([seed[1] for seed in floored]), span([100 * seed[2] for seed in seeds], "{:.0f}%"),
-                     span([seed[3] for seed in seeds], "{:.2f}"), span([seed[4] for seed in floored], "{:.2f}")])
-    return [variant.write("movavg", header, rows, "movavg's ε as its runs used it", "the range over seeds",
-                          csv_rows)] if rows else []
+                     span([100 * seed[3] for seed in seeds], "{:.0f}%"), span([seed[4] for seed in seeds], "{:.2f}"),
+                     span([seed[5] for seed in floored], "{:.2f}")])
+    return [variant.write("movavg", header, rows, "movavg's ε as its runs used it", "the range over seeds; its "
+                          "ceiling is ε_ub, ε0 unless --clip-upper", csv_rows)] if rows else []
 
 
 def time_limit(run: FinishedRun) -> int | None:

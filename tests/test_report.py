@@ -625,12 +625,17 @@ def test_movavg_table_gives_when_its_epsilon_reaches_the_floor_and_how_long_it_s
              config={"clip_lower": 0.1})
     make_run(tmp_path, "Pendulum-v1", "movavg", 3, [1.0] * 100, clip_ranges=(0.2, 0.2, 0.19, 0.2, 0.21, 0.2),
              config={"clip_lower": 0.1})  # never at its floor
+    make_run(tmp_path, "Hopper-v5", "movavg", 1, [1.0] * 100, clip_ranges=(0.3, 0.3, 0.25, 0.3),
+             config={"clip_init": 0.2, "clip_lower": 0.1, "clip_upper": 0.3})  # --clip-upper above ε0
     assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
     markdown = (tmp_path / "out" / "movavg.md").read_text()
-    assert "| Pendulum-v1 | 3 | 0.1 | 2/3 | 3 | 0%–67% | 0.10–0.20 | 0.10–0.12 |" in markdown
+    assert "| Pendulum-v1 | 3 | 0.1 | 2/3 | 3 | 0%–67% | 17%–67% | 0.10–0.20 | 0.10–0.12 |" in markdown
+    assert "| Hopper-v5 | 1 | 0.1 | 0/1 | — | 0% | 75% | 0.30 | — |" in markdown
     header, *rows = read_csv(tmp_path / "out" / "movavg.csv")
-    assert header[4:6] == ["first update at the floor", "share of updates at the floor"]
-    assert [row[4:6] for row in rows] == [["3", "0.500"], ["3", "0.667"], ["", "0.000"]]
+    assert header[4:7] == ["first update at the floor", "share of updates at the floor",
+                           "share of updates at the ceiling"]
+    assert [row[4:7] for row in rows] == [["3", "0.500", "0.167"], ["3", "0.667", "0.167"], ["", "0.000", "0.667"],
+                                          ["", "0.000", "0.750"]]
 
 
 def test_t_test_power_is_the_noncentral_t_not_the_normal_approximation():
