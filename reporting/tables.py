@@ -76,6 +76,11 @@ class Variant:
             return None
         return self.cells[label][(env_id, schedule)][np.isin(seeds, sorted(self.seeds))]
 
+    @property
+    def article(self) -> Reference | None:
+        """The article's tables among the references (None where they were not given)."""
+        return next((reference for reference in self.references if reference.name == "article"), None)
+
     def runs_of(self, env_id: str, schedule: str) -> list[FinishedRun]:
         """The task's runs of the strategy, by seed."""
         return sorted((run for run in self.runs if (run.env_id, run.schedule) == (env_id, schedule)),
@@ -206,7 +211,7 @@ def ranked(means: dict[str, float]) -> str:
 def order_table(variant: Variant) -> list[str]:
     """Per task where every strategy ran: the strategies ranked by their Metric II mean, beside the article's ranking
     by its Table III where it has all of them, so that a reading's "the order holds" is the table's."""
-    article = next((reference for reference in variant.references if reference.name == "article"), None)
+    article = variant.article
     cells, rows = variant.cells["II"], []
     for env_id in (e for e in variant.envs if all((e, s) in cells for s in variant.schedules)):
         ours = ranked({s: cells[(env_id, s)].mean() for s in variant.schedules})
@@ -505,7 +510,7 @@ def seed_ranges_table(variant: Variant) -> list[str]:
 def power_table(variant: Variant) -> list[str]:
     """Per task and strategy: could our seeds see the article's gap to constant (Metric II, its Table III)? The gap,
     our two cells' pooled std, the power of a 5%-level t-test at our seeds and the seeds a side that 80% needs."""
-    article = next((reference for reference in variant.references if reference.name == "article"), None)
+    article = variant.article
     if article is None:
         return []
     cells, rows = variant.cells["II"], []
