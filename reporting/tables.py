@@ -46,7 +46,7 @@ from reporting.statistics import (
     welch_interval,
 )
 from runs import ENVPOOL_SUFFIX, NO_BOOTSTRAP_SUFFIX
-from schedules import SCHEDULES
+from schedules import FLOOR, SCHEDULES
 
 
 @dataclass
@@ -449,7 +449,7 @@ def movavg_table(variant: Variant) -> list[str]:
                            "share of updates at the floor", "share of updates at the ceiling", "ε at the end",
                            "highest ε after the floor"]], {}
     for run in runs:
-        floor = run.clip_lower if run.clip_lower is not None else min(0.1, run.clip_init / 2)
+        floor = run.clip_lower if run.clip_lower is not None else FLOOR.of(run.clip_init)
         ceiling = run.clip_upper if run.clip_upper is not None else run.clip_init
         at_floor, at_ceiling = (np.isclose(run.clip_ranges, bound, rtol=0, atol=1e-9)  # clamped: exactly the bound
                                 for bound in (floor, ceiling))

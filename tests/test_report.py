@@ -718,7 +718,7 @@ def test_twins_part_where_their_episodes_first_differ_and_the_study_variant_lear
 
 
 def test_order_table_ranks_the_strategies_beside_the_articles_ranking(tmp_path):
-    # CartPole: ours constant 100 > zshape 90 = linear 90, the article's constant > linear > zshape.
+    # CartPole: ours constant 100 > linear 90 = zshape 90, the article's constant > linear > zshape.
     # Acrobot: the same order on both sides. Hopper-v5: no article cells. Pendulum: zshape never ran, so no row.
     for seed, offset in zip(SEEDS, OFFSETS, strict=True):
         for env_id, levels in (("CartPole-v1", (100.0, 90.0, 90.0)), ("Acrobot-v1", (-80.0, -90.0, -85.0)),
