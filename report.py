@@ -42,6 +42,8 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               Metric II, and its gait (hops above 1,500, else stands)
     backends                  per task, settings and strategy run on both env backends: each seed's Metric II on
                               gymnasium's envs and on EnvPool's, and Welch's p (the learning check of EnvPool)
+    mujoco_study              per MuJoCo robot at its study's settings (reporting/robots.py): each strategy's
+                              Metric II, mean ± std, and its 95% Welch interval against constant's
     published                 per MuJoCo robot and variant, constant ε: our Metric II and evaluation (the range over
                               seeds) beside published PPO's (references/published_ppo.tsv)
     curves_GROUP.png          learning curves per task group: mean over seeds, light band ± std, dark band ± s.e.
@@ -86,7 +88,7 @@ from reporting.finished import (
     variant_title,
 )
 from reporting.published import published_table
-from reporting.robots import robot_improvement_tables
+from reporting.robots import mujoco_study_table, robot_improvement_tables
 from reporting.tables import TABLES, Variant, backend_table, comparison_table, gait_table, headline_table
 from reporting.twins import twins_table
 from schedules import SCHEDULES
@@ -191,7 +193,8 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
     if references and variants[0].suffix == "":
         sections.insert(0, headline_table(variants, out))
-    sections += robot_improvement_tables(variants, out) + gait_table(runs, out) + backend_table(runs, out)
+    sections += mujoco_study_table(variants, out) + robot_improvement_tables(variants, out)
+    sections += gait_table(runs, out) + backend_table(runs, out)
     sections += published_table(runs, out)
     sections += twins_table(runs, out)
     objective_figure(out)

@@ -1,7 +1,7 @@
-"""The ε_t study on the robots, each at the settings it runs at: rliable's probability that a strategy improves on
-constant over the MuJoCo robots, and over those and the PyBullet robots together (improvement_mujoco_study,
-improvement_robots). The MuJoCo robots' runs lie in two variants (Hopper-v5 at CleanRL's settings, the others at the
-RL Zoo's), so no one variant's tables hold them all."""
+"""The ε_t study on the robots, each at the settings it runs at: each MuJoCo robot's strategies beside constant
+(mujoco_study), and rliable's probability that a strategy improves on constant over the MuJoCo robots, and over those
+and the PyBullet robots together (improvement_mujoco_study, improvement_robots). The MuJoCo robots' runs lie in two
+variants (Hopper-v5 at CleanRL's settings, the others at the RL Zoo's), so no one variant's tables hold them all."""
 
 from __future__ import annotations
 
@@ -11,8 +11,9 @@ from pathlib import Path
 from envs import TASK_GROUPS
 from reporting.figures import improvement_figure
 from reporting.finished import BASELINE, MIN_SEEDS
-from reporting.statistics import probability_of_improvement
+from reporting.statistics import probability_of_improvement, welch_interval
 from reporting.tables import IMPROVEMENT_HEADER, Variant, improvement_rows, write_markdown
+from schedules import SCHEDULES
 
 # The variant of each robot's ε_t study: its settings' suffix, as its calibration chose them (results/README.md).
 MUJOCO_STUDY = {"Hopper-v5": "__cleanrl", "Walker2d-v5": "", "HalfCheetah-v5": ""}
@@ -55,3 +56,37 @@ def robot_improvement_tables(variants: list[Variant], out: Path) -> list[str]:
         improvement_figure(out / f"improvement_{name}.png", estimates, tasks,
                            "each at its study's settings, time limits bootstrapped")
     return sections
+
+
+def mujoco_study_table(variants: list[Variant], out: Path) -> list[str]:
+    """A row per MuJoCo robot that has runs at its study's settings: each strategy's Metric II over all its seeds
+    (as metric_II and welch_ci count them), and its Welch interval against constant's where both have MIN_SEEDS."""
+    by_suffix = {variant.suffix: variant for variant in variants}
+    header, rows = ["task", *SCHEDULES], []
+    for env_id, suffix in MUJOCO_STUDY.items():
+        if (variant := by_suffix.get(suffix)) is None or env_id not in variant.envs:
+            continue
+        cells = variant.cells["II"]
+        baseline = cells.get((env_id, BASELINE))
+        row = [f"{env_id}{suffix}"]
+        for schedule in SCHEDULES:
+            if (values := cells.get((env_id, schedule))) is None:
+                row.append("—")
+                continue
+            cell = variant.ours(values)
+            if schedule != BASELINE and baseline is not None and min(len(values), len(baseline)) >= MIN_SEEDS:
+                low, high = welch_interval(values, baseline)
+                cell += f" [{low:.1f}, {high:.1f}]" + (" ↑" if low > 0 else " ↓" if high < 0 else "")
+            row.append(cell)
+        rows.append(row)
+    if not rows:
+        return []
+    with open(out / "mujoco_study.csv", "w", newline="") as file:
+        csv.writer(file).writerows([header, *rows])
+    return [write_markdown(out / "mujoco_study.md", header, rows,
+                           f"The ε_t study on the MuJoCo robots: Metric II, and its 95% Welch interval against "
+                           f"{BASELINE}'s",
+                           "mean ± std over seeds (n= where not the grid's), then [low, high] of the strategy's "
+                           f"Metric II minus {BASELINE}'s where each has {MIN_SEEDS} seeds or more, ↑ / ↓ where it "
+                           "leaves out 0; each robot at its study's settings (Hopper-v5 at CleanRL's, the others at "
+                           "the RL Zoo's), time limits bootstrapped")]

@@ -144,7 +144,7 @@ def test_every_number_of_a_reading_is_a_figure_of_the_committed_report(page, sta
 def test_results_readme_is_a_page_a_person_reads():
     page = shown((ROOT / "results" / "README.md").read_text())
     assert len(page.encode()) <= 25 * 1024
-    assert page.count("\n| task |") == 2  # the headline and published PPO; the rest, the machines too, are linked
+    assert page.count("\n| task |") == 3  # the headline, published PPO, the MuJoCo study; the rest are linked
     for link in re.findall(r"\]\((report/[\w./-]+)\)", page):
         assert (ROOT / "results" / link).exists(), link
 

@@ -571,6 +571,38 @@ def test_the_mujoco_study_is_compared_across_the_settings_its_robots_run_at(tmp_
         [schedule, "1.00"] for schedule in SCHEDULES if schedule != "constant"]
 
 
+def test_the_mujoco_study_table_sets_each_strategy_beside_constant_at_its_robots_settings(tmp_path):
+    """One row a robot at its study's settings (Hopper-v5 at CleanRL's, the others at the Zoo's): each strategy's
+    Metric II, mean ± std, and its 95% Welch interval against constant's, marked where it leaves out 0; a cell of too
+    few seeds gives no interval, and a robot's runs at other settings stay out of it."""
+    levels = {"constant": 100.0, "linear": 130.0, "exponential": 101.0, "zshape": 60.0}
+    for (root, env_id, config), (schedule, level), seed in itertools.product(
+            [("runs", "Hopper-v5", {"settings": "cleanrl"}), ("runs/zoo", "Hopper-v5", {}),
+             ("runs", "HalfCheetah-v5", {})], levels.items(), (1, 2, 3)):
+        make_run(tmp_path / root, env_id, schedule, seed, [level + 10.0 * seed] * 100, config=config)
+    for seed in (1, 2):
+        make_run(tmp_path / "runs", "HalfCheetah-v5", "movavg", seed, [500.0 + seed] * 100)
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    rows = read_csv(out / "mujoco_study.csv")
+    assert rows[0] == ["task", *SCHEDULES]
+    assert [row[0] for row in rows[1:]] == ["Hopper-v5__cleanrl", "HalfCheetah-v5"]  # Hopper-v5 at the Zoo's: out
+    seeds = 10.0 * np.array([1, 2, 3])
+
+    def interval(level):
+        low, high = statistics.welch_interval(level + seeds, 100.0 + seeds)
+        return f"[{low:.1f}, {high:.1f}]"
+
+    hopper = dict(zip(rows[0], rows[1], strict=True))
+    assert hopper["constant"] == "120.0 ± 10.0"
+    assert hopper["linear"].startswith("150.0 ± 10.0 [") and hopper["linear"].endswith("] ↑")
+    assert hopper["zshape"].endswith("] ↓") and hopper["movavg"] == "—"
+    assert hopper["exponential"] == f"121.0 ± 10.0 {interval(101.0)}"
+    cheetah = dict(zip(rows[0], rows[2], strict=True))
+    assert cheetah["movavg"] == "501.5 ± 0.7 (n=2)"  # two seeds: no interval
+    assert (out / "mujoco_study.md").read_text().strip() in (out / "report.md").read_text()
+
+
 def test_a_checks_extra_seeds_join_their_cell_and_leave_the_grid_as_it_is(tmp_path):
     """A backend check's seeds 4-5 of Walker2d-v5 constant beside a 3-seed grid: their cell is over 5 seeds and says
     so; the grid's other cells carry no seed note and miss nothing, and the probabilities of improvement are over the
