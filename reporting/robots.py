@@ -11,8 +11,8 @@ from pathlib import Path
 from envs import TASK_GROUPS
 from reporting.figures import improvement_figure
 from reporting.finished import BASELINE, MIN_SEEDS
-from reporting.statistics import probability_of_improvement, welch_interval
-from reporting.tables import IMPROVEMENT_HEADER, Variant, improvement_rows, write_markdown
+from reporting.statistics import probability_of_improvement
+from reporting.tables import IMPROVEMENT_HEADER, Variant, improvement_rows, welch_against_baseline, write_markdown
 from schedules import SCHEDULES
 
 # The variant of each robot's ε_t study: its settings' suffix, as its calibration chose them (results/README.md).
@@ -74,9 +74,10 @@ def mujoco_study_table(variants: list[Variant], out: Path) -> list[str]:
                 row.append("—")
                 continue
             cell = variant.ours(values)
-            if schedule != BASELINE and baseline is not None and min(len(values), len(baseline)) >= MIN_SEEDS:
-                low, high = welch_interval(values, baseline)
-                cell += f" [{low:.1f}, {high:.1f}]" + (" ↑" if low > 0 else " ↓" if high < 0 else "")
+            if schedule != BASELINE and baseline is not None and (
+                    interval := welch_against_baseline(values, baseline)) is not None:
+                low, high, verdict = interval
+                cell += f" [{low:.1f}, {high:.1f}]" + {"better": " ↑", "worse": " ↓"}.get(verdict, "")
             row.append(cell)
         rows.append(row)
     if not rows:

@@ -278,6 +278,15 @@ def threshold_table(variant: Variant) -> list[str]:
                           [header, *csv_rows])] if rows else []
 
 
+def welch_against_baseline(values: np.ndarray, baseline: np.ndarray) -> tuple[float, float, str] | None:
+    """The 95% Welch interval of mean(values) − mean(baseline) and its reading ("better" or "worse" where it leaves
+    out 0), or None unless each side has MIN_SEEDS seeds: the one rule of every interval against constant."""
+    if min(len(values), len(baseline)) < MIN_SEEDS:
+        return None
+    low, high = welch_interval(values, baseline)
+    return low, high, "better" if low > 0 else "worse" if high < 0 else "no clear difference"
+
+
 def welch_table(variant: Variant) -> list[str]:
     rows = []
     cells = variant.cells["II"]
@@ -286,11 +295,10 @@ def welch_table(variant: Variant) -> list[str]:
         if schedule == BASELINE or values is None or baseline is None:
             continue
         difference = f"{values.mean() - baseline.mean():.1f}"
-        if min(len(values), len(baseline)) < MIN_SEEDS:
+        if (interval := welch_against_baseline(values, baseline)) is None:
             rows.append([env_id, schedule, difference, "—", "—", f"needs {MIN_SEEDS} seeds or more on each side"])
             continue
-        low, high = welch_interval(values, baseline)
-        verdict = "better" if low > 0 else "worse" if high < 0 else "no clear difference"
+        low, high, verdict = interval
         rows.append([env_id, schedule, difference, f"{low:.1f}", f"{high:.1f}", verdict])
     return [variant.write("welch_ci", ["task", "strategy", "difference", "CI low", "CI high", "reading"], rows,
                           f"Metric II minus {BASELINE}'s: 95% Welch t confidence interval over seeds")]

@@ -118,6 +118,15 @@ def test_welch_interval_is_scipys_welch_t_interval():
     assert statistics.welch_interval(np.full(5, 500.0), np.full(5, 490.0)) == (10.0, 10.0)  # no spread on either side
 
 
+def test_an_interval_against_constant_needs_min_seeds_a_side_and_reads_better_only_where_it_leaves_out_0():
+    baseline = np.array([100.0, 101.0, 99.0, 100.5, 99.5])
+    assert tables.welch_against_baseline(baseline[:2] + 50, baseline) is None  # 2 seeds: no interval
+    assert tables.welch_against_baseline(baseline + 50, baseline[:2]) is None
+    for shift, reading in ((50.0, "better"), (-50.0, "worse"), (0.25, "no clear difference")):
+        low, high, verdict = tables.welch_against_baseline(baseline[::-1] + shift, baseline)
+        assert (low, high) == statistics.welch_interval(baseline[::-1] + shift, baseline) and verdict == reading
+
+
 def test_missing_and_incomplete_runs_are_named(report_dir, capsys):
     root, out = report_dir
     text = (out / "report.md").read_text()
