@@ -42,6 +42,13 @@ DEFAULT_OUT = "runs/paper"  # with --timesteps-scale F: runs/paper-scaleF
 NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
 
 
+# Slurm sends SIGTERM this many seconds before a task's time limit. A run stopped by it finishes the iteration under
+# way and writes its checkpoint, and both must fit in the lead: the longest iteration of the study's tasks is
+# CarRacing-v3's, about a minute on one core (benchmarks/measurements/breakdown/), and machines of one kind differ by
+# up to 3.5×. tests/test_grid.py checks the lead against the committed measurements; docs/runs.md sizes --time.
+SLURM_SIGNAL_LEAD = 300
+
+
 class UsageError(Exception):
     """A bad option: one line, 'run_all.sh: error: ...', exit code 2, nothing written."""
 
@@ -479,10 +486,11 @@ def submit(grid: Grid, directory: Path, count: int) -> int:
     """One Slurm job array, one task with 1 CPU per run, at most --jobs at a time; then the report, made here after
     the array with --wait, or else by a job that starts when every task has ended."""
     out, task_script = grid.out, shlex.quote(str(directory / "task.sh"))
-    # --signal: SIGTERM 5 minutes before the time limit, to the batch shell, which task.sh makes the run itself.
+    # --signal: SIGTERM SLURM_SIGNAL_LEAD seconds before the time limit, to the batch shell, which task.sh makes the
+    # run itself.
     array = subprocess.run(
         ["sbatch", "--parsable", "--job-name=ppo-clip-grid", f"--array=0-{count - 1}%{grid.jobs}", "--cpus-per-task=1",
-         "--ntasks=1", "--signal=B:TERM@300", f"--output={out}/logs/slurm-%A_%a.out", *grid.sbatch,
+         "--ntasks=1", f"--signal=B:TERM@{SLURM_SIGNAL_LEAD}", f"--output={out}/logs/slurm-%A_%a.out", *grid.sbatch,
          *(["--wait"] if grid.wait else []), f"--wrap=exec bash {task_script} $SLURM_ARRAY_TASK_ID"],
         stdout=subprocess.PIPE, text=True)
     if array.returncode:

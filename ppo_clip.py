@@ -136,8 +136,14 @@ class NatureCNN(nn.Module):
         # Channels-last (NHWC) layout: the same convolutions, which oneDNN computes faster on CPUs (~20% per step).
         self.cnn.to(memory_format=torch.channels_last)
 
+    @staticmethod
+    def scale(obs: torch.Tensor) -> torch.Tensor:
+        """uint8 frames to float32 in [0, 1], channels-last. ppo_update scales its whole batch once, so that the
+        minibatches of its K epochs arrive as floats (one cast and divide per update, not one per minibatch)."""
+        return obs.contiguous(memory_format=torch.channels_last).float() / 255.0
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        frames = obs.contiguous(memory_format=torch.channels_last).float() / 255.0
+        frames = self.scale(obs) if obs.dtype == torch.uint8 else obs
         return self.linear(self.cnn(frames))
 
 
@@ -478,8 +484,10 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
                loss_function=minibatch_loss) -> dict:
     """K epochs over shuffled minibatches of size M, one gradient step on `loss_function` each (minibatch_loss, or
     its runs.compiled version). Returns the update's statistics (UpdateStatistics.summary)."""
-    samples = (buffer.obs.flatten(0, 1), buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1),
-               advantages.flatten(), returns.flatten())
+    obs = buffer.obs.flatten(0, 1)
+    obs = NatureCNN.scale(obs) if obs.dtype == torch.uint8 else obs  # frames: once, not in every minibatch
+    samples = (obs, buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1), advantages.flatten(),
+               returns.flatten())
     batch_size, minibatch_size, device = len(samples[0]), args.minibatch_size, samples[0].device
     statistics = UpdateStatistics(args.update_epochs, batch_size, minibatch_size, device)
     shuffled = [torch.empty_like(tensor) for tensor in samples]

@@ -21,6 +21,7 @@ import os
 import platform
 import shutil
 import signal
+import subprocess
 import sys
 import time
 import typing
@@ -324,6 +325,28 @@ def package_versions() -> dict:
     return versions
 
 
+HERE = Path(__file__).resolve().parent
+# What runs and benchmarks write into the tree (not code): a tree that differs from its commit only there is clean.
+OUTPUTS = ("results", "benchmarks/measurements", "benchmarks/carracing_frames.png")
+
+
+def git(*args: str) -> str:
+    """git's output in this file's repository (or worktree), or "" where there is no git or no repository."""
+    try:
+        return subprocess.run(["git", *args], capture_output=True, text=True, cwd=HERE, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return ""
+
+
+def source_revision() -> dict:
+    """The commit of the code that runs, and whether tracked files other than OUTPUTS differ from it (None for both
+    outside a git checkout)."""
+    commit = git("rev-parse", "HEAD") or None
+    changed = git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                  *(f":(exclude){path}" for path in OUTPUTS))
+    return {"commit": commit, "dirty": None if commit is None else bool(changed)}
+
+
 def cpu_model() -> str:
     """The processor's name from /proc/cpuinfo (Linux), else platform's."""
     cpuinfo = Path("/proc/cpuinfo")
@@ -333,11 +356,14 @@ def cpu_model() -> str:
 
 
 def session_record(args, device: torch.device, global_step: int) -> dict:
-    """How one session of a run (its start, or a resume) trained: the machine and the flags that change speed or
-    numerics but not the run's settings. summary.json lists them, one per session, so a reader can check them."""
-    return {"from_step": global_step, "to_step": global_step, "train_seconds": 0.0, "cpu": cpu_model(),
-            "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(), "compile": args.compile,
-            "vector_env": args.vector_env, "device": str(device)}
+    """How one session of a run (its start, or a resume) trained: the code (commit, and whether the tree was dirty),
+    the machine (the CPU and the instruction set torch dispatches its kernels for: another CPU can take another kernel
+    path, whose float32 results differ in the last digits) and the flags that change speed or numerics but not the
+    run's settings. summary.json lists them, one per session, so a reader can check them (docs/runs.md)."""
+    return {"from_step": global_step, "to_step": global_step, "train_seconds": 0.0, **source_revision(),
+            "cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_count": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(), "compile": args.compile, "vector_env": args.vector_env,
+            "device": str(device)}
 
 
 def pack_bytes(data: bytes | None) -> torch.Tensor | None:

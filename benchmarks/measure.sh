@@ -28,7 +28,8 @@ for group in ${groups[*]}; do
       for task in CartPole-v1 Pendulum-v1 HopperBulletEnv-v0; do
         "$PYTHON" benchmarks/breakdown.py --task "$task" --compile --json "$OUT/breakdown/$task.json"
       done
-      "$PYTHON" benchmarks/breakdown.py --task CarRacing-v3 --json "$OUT/breakdown/CarRacing-v3.json" ;;
+      # CarRacing-v3 beside the commit before its update was made faster (aa15264), measured just before it
+      "$PYTHON" benchmarks/breakdown.py --task CarRacing-v3 --against aa15264 --json "$OUT/breakdown/CarRacing-v3.json" ;;
     env-backends)
       "$PYTHON" benchmarks/env_backends.py --steps 2000 --repeats 3 --json "$OUT/env_backends.json" ;;
     carracing)

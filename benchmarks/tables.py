@@ -181,6 +181,21 @@ def breakdown_table(measurements: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def against_table(measurements: list[dict]) -> str:
+    """The breakdowns measured with --against: the earlier commit's row, then this one's, and the ratios the two
+    give (the update's seconds, this commit's over the earlier one's)."""
+    lines = ["| task | commit | update | of which in kernels | update / kernels | iteration | floor | "
+             "iteration / floor | update / the earlier commit's |", "|" + "---|" * 9]
+    for m in by_task([m for m in measurements if "against" in m]):
+        for row in (m["against"], m):
+            iteration = row["rollout"] + row["gae"] + row["update"]
+            against = f"**{row['update'] / m['against']['update']:.2f}×**" if row is m else "—"
+            lines.append(f"| {row['task']} | {row['machine']['commit']} | {row['update']:.2f} s | "
+                         f"{row['update_kernels']:.2f} s | {row['update'] / row['update_kernels']:.2f}× | "
+                         f"{iteration:.2f} s | {row['floor']:.2f} s | {iteration / row['floor']:.2f}× | {against} |")
+    return "\n".join(lines)
+
+
 def floor_table(throughput: list[dict], breakdowns: list[dict]) -> str:
     """SB3's and our time per 1,000 env steps (throughput's medians, of the task's measurement with the most repeats)
     beside the floor (breakdown's env share plus kernels), and SB3's time over the floor: the largest ours/SB3 that
@@ -239,6 +254,9 @@ def tables(measurements: Path = MEASUREMENTS) -> dict[str, str]:
     if breakdowns := load(measurements / "breakdown"):
         made["breakdown"] = breakdown_table(breakdowns)
         named["where the time goes"] = breakdowns
+        if any("against" in m for m in breakdowns):
+            made["against"] = against_table(breakdowns)
+            named["side by side with an earlier commit"] = [m["against"] for m in breakdowns if "against" in m]
         if throughput:
             made["floor"] = floor_table(throughput, breakdowns)
     for name, table, title in (("env_backends", env_backends_table, "EnvPool and gymnasium"),

@@ -4,6 +4,7 @@ import csv
 import dataclasses
 import json
 import re
+import subprocess
 import typing
 
 import pytest
@@ -179,7 +180,31 @@ def test_summary_records_how_the_run_was_made(tiny_run):
     assert session["compile"] is False and session["vector_env"] == "sync" and session["device"] == "cpu"
     assert session["torch_threads"] == 1 and session["cpu_count"] >= 1
     assert session["cpu"] == runs.cpu_model() and session["cpu"] not in ("", "unknown")
+    assert session["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and session["cpu_capability"]
     assert 0 < session["train_seconds"] <= summary["train_seconds"]
+    head = runs.git("rev-parse", "HEAD")  # the tests run from a checkout (CI's clone): the run names its commit
+    assert re.fullmatch("[0-9a-f]{40}", session["commit"]) and session["commit"] == head
+    assert session["dirty"] is bool(runs.git("status", "--porcelain", "--untracked-files=no", "--", ".",
+                                             *(f":(exclude){path}" for path in runs.OUTPUTS)))
+
+
+def test_source_revision_sees_a_dirty_tree_and_no_repository(tmp_path, monkeypatch):
+    repository = tmp_path / "repository"
+    (repository / "results").mkdir(parents=True)
+    (repository / "results" / "run.csv").write_text("1\n")
+    (repository / "code.py").write_text("x = 1\n")
+    for command in (["init", "-q"], ["add", "."], ["-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c"]):
+        call = ["git", "-C", str(repository), *command]
+        assert subprocess.run(call, capture_output=True).returncode == 0
+    monkeypatch.setattr(runs, "HERE", repository)
+    clean = runs.source_revision()
+    assert clean["dirty"] is False and clean["commit"] == runs.git("rev-parse", "HEAD")
+    (repository / "results" / "run.csv").write_text("2\n")  # an output changed: still clean
+    assert runs.source_revision()["dirty"] is False
+    (repository / "code.py").write_text("x = 2\n")
+    assert runs.source_revision() == {"commit": clean["commit"], "dirty": True}
+    monkeypatch.setattr(runs, "HERE", tmp_path)  # not a repository: nothing to name
+    assert runs.source_revision() == {"commit": None, "dirty": None}
 
 
 def test_updates_csv_matches_tensorboard(tiny_run):

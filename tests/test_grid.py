@@ -16,6 +16,7 @@ import torch
 
 import envs
 import grid
+import ppo_clip
 import runs
 import schedules
 from conftest import ROOT, finish, wait_until
@@ -315,3 +316,48 @@ def test_named_settings_and_the_env_backend_are_variants_of_the_grid(tmp_path):
     assert made[0].budget == envs.NAMED_SETTINGS["cleanrl"]["Hopper-v5"]["total_timesteps"]
     with pytest.raises(grid.UsageError, match="--settings cleanrl has settings for Hopper-v5"):
         checked(tmp_path, "--envs", "CartPole-v1", "--settings", "cleanrl")
+
+
+def test_slurm_warns_each_run_in_time_to_finish_an_iteration_and_write_its_checkpoint(tmp_path, monkeypatch):
+    """sbatch is asked for SIGTERM ahead of the time limit by a lead that covers the longest iteration of the committed
+    breakdowns (CarRacing-v3's), on a machine 3.5× slower than the one measured (machines of one kind differ by that
+    much), and the writing of that task's checkpoint, timed here and given the same margin."""
+    commands = []
+
+    def sbatch(command, **kwargs):
+        commands.append(command)
+        return subprocess.CompletedProcess(command, 0, stdout="123\n")
+
+    monkeypatch.setattr(grid.subprocess, "run", sbatch)
+    stand_in = tmp_path / "bin" / "sbatch"  # for check(), which looks for sbatch; submit's calls go to the recorder
+    stand_in.parent.mkdir()
+    stand_in.write_text("#!/bin/sh\nexit 1\n")
+    stand_in.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{stand_in.parent}{os.pathsep}{os.environ['PATH']}")
+    options = checked(tmp_path / "out", "--launcher", "slurm", "--envs", "CarRacing-v3", "--schedules", "constant",
+                      "--seeds", "1")
+    assert grid.submit(options, tmp_path, 1) == 0
+    signals = [flag for flag in commands[0] if flag.startswith("--signal")]
+    assert len(signals) == 1, commands[0]
+    match = re.fullmatch(r"--signal=B:TERM@(\d+)", signals[0])
+    assert match, signals[0]  # B: to the batch shell, which task.sh makes the run; TERM: the run saves a checkpoint
+
+    iterations = {}
+    for path in (ROOT / "benchmarks" / "measurements" / "breakdown").glob("*.json"):
+        measured = json.loads(path.read_text())
+        iterations[measured["task"]] = measured["rollout"] + measured["gae"] + measured["update"]
+    longest = max(iterations, key=iterations.get)
+    assert longest == "CarRacing-v3" and iterations[longest] > 30
+
+    args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(["--env-id", longest]))
+    vec_env = envs.make_vec_env(args, 1, "sync")
+    agent = ppo_clip.make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, "cpu")
+    vec_env.close()
+    optimizer = ppo_clip.make_optimizer(agent, args)
+    for parameter in agent.parameters():  # Adam's state at full size, as a checkpoint of a run under way holds it
+        parameter.grad = torch.zeros_like(parameter)
+    optimizer.step()
+    start = time.perf_counter()
+    runs.save_checkpoint({"model": agent.state_dict(), "optimizer": optimizer.state_dict()}, tmp_path / "c.pt")
+    checkpoint_seconds = time.perf_counter() - start
+    assert int(match[1]) >= 3.5 * (iterations[longest] + checkpoint_seconds)

@@ -6,6 +6,7 @@ import signal
 import pytest
 import torch
 
+import runs
 from conftest import assert_same_run, checkpoint_step, episode_rows, finish, scalars, start, wait_until
 
 pytestmark = pytest.mark.slow  # trains, starts processes or runs the grid
@@ -37,6 +38,9 @@ def test_ctrl_c_then_resume_gives_the_same_weights(tmp_path):
     first, second = summary["sessions"]
     assert first["from_step"] == 0 and first["to_step"] == second["from_step"] == state["global_step"]
     assert second["to_step"] == 16384
+    for session in (first, second):  # each session names the code and the CPU that made it (docs/runs.md)
+        assert session["commit"] == runs.git("rev-parse", "HEAD") and isinstance(session["dirty"], bool)
+        assert session["cpu"] and session["cpu_capability"]
 
 
 def test_crash_then_resume_gives_the_same_weights(tmp_path):

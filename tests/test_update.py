@@ -96,3 +96,36 @@ def test_every_step_clips_the_global_gradient_norm(action_space):
 
 def global_norm(agent) -> float:
     return torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in agent.parameters()])).item()
+
+
+def test_frames_scaled_once_per_update_train_as_frames_scaled_in_each_minibatch():
+    """ppo_update scales a pixel rollout's uint8 frames to floats once (NatureCNN.scale), not in each minibatch of
+    each epoch as the CNN does with the rollout's frames: the same floats in the same layout, so the same weights, bit
+    for bit, as an update whose every minibatch arrives as uint8 frames (the update before this one was faster)."""
+    obs_space = gym.spaces.Box(0, 255, (4, 64, 64), np.uint8)
+    action_space = gym.spaces.Box(-1, 1, (3,), np.float32)
+    config = dataclasses.replace(CONFIG, minibatch_size=8, update_epochs=2)
+    results, seen = [], []
+    for as_frames in (False, True):
+        torch.manual_seed(7)
+        agent = ActorCritic(obs_space, action_space, [], "relu", False, -2.0, use_sde=True)
+        agent.reset_noise(4)
+        optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
+        buffer = RolloutBuffer(4, 4, obs_space, action_space, "cpu")
+        buffer.obs[:] = torch.randint(0, 256, buffer.obs.shape, dtype=torch.uint8)
+        buffer.actions[:] = torch.randn(buffer.actions.shape)
+        buffer.logprobs[:] = torch.randn(4, 4)
+        advantages, returns = torch.randn(4, 4), torch.randn(4, 4)
+
+        def loss(agent, obs, *args, as_frames=as_frames, **kwargs):
+            seen.append(obs.dtype)
+            if as_frames:  # back to the exact bytes (k/255 · 255 rounds to k): the CNN scales this minibatch itself
+                obs = (obs * 255.0).round().to(torch.uint8)
+            return minibatch_loss(agent, obs, *args, **kwargs)
+
+        stats = ppo_update(agent, optimizer, buffer, advantages, returns, 0.4, config, loss)
+        results.append(([parameter.detach().clone() for parameter in agent.parameters()], stats))
+    assert set(seen) == {torch.float32}  # the update hands its loss floats
+    (scaled_once, stats_once), (per_minibatch, stats_per_minibatch) = results
+    assert all(torch.equal(a, b) for a, b in zip(scaled_once, per_minibatch, strict=True))
+    assert stats_once == stats_per_minibatch
