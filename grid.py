@@ -32,6 +32,7 @@ try:
     import runs
     import schedules
     from ppo_clip import Args
+    from runs import UsageError  # a bad option: one line, 'run_all.sh: error: ...', exit code 2, nothing written
 except ImportError as error:  # run_all.sh's one-line error, not a traceback, for a Python without the packages
     print(f"run_all.sh: error: {sys.executable} cannot import the project's modules ({error}); give --python the "
           "Python of the project's environment", file=sys.stderr)
@@ -47,10 +48,6 @@ NUMBER = re.compile(r"([0-9]+\.?[0-9]*|\.[0-9]+)([eE][-+]?[0-9]+)?")
 # CarRacing-v3's, about a minute on one core (benchmarks/measurements/breakdown/), and machines of one kind differ by
 # up to 3.5×. tests/test_grid.py checks the lead against the committed measurements; docs/runs.md sizes --time.
 SLURM_SIGNAL_LEAD = 300
-
-
-class UsageError(Exception):
-    """A bad option: one line, 'run_all.sh: error: ...', exit code 2, nothing written."""
 
 
 def cores() -> int:

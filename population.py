@@ -1,6 +1,6 @@
 """Many runs of one task in one process: seeds and strategies trained together, each as it would train alone.
 
-    python population.py --env-id Pendulum-v1 --clip-schedules constant,zshape --seeds 1,2,3 --out runs/population
+    python population.py --env-id Pendulum-v1 --schedules constant,zshape --seeds 1,2,3 --out runs/population
     python population.py --env-id CartPole-v1 --seeds 1-5 --out runs/pop --resume      # continue it after Ctrl-C
     python population.py --env-id Acrobot-v1 --members constant:4,zshape:1 --out runs  # any runs of one task
 
@@ -398,7 +398,7 @@ class Population:
 
 
 # ==============================================================================================================
-# The command line: members from --clip-schedules × --seeds, the rest of the flags shared (ppo_clip.py's)
+# The command line: members from --schedules × --seeds, the rest of the flags shared (ppo_clip.py's)
 # ==============================================================================================================
 
 
@@ -418,10 +418,10 @@ def parse_seeds(text: str) -> list[int]:
 def population_parser() -> argparse.ArgumentParser:
     parser = runs.Parser(prog="population.py", description=__doc__.split("\n\n")[0], add_help=False,
                          allow_abbrev=False)
-    parser.add_argument("--clip-schedules", default="constant",
+    parser.add_argument("--schedules", default="constant",
                         help=f"comma list of strategies (default: constant): {', '.join(schedules.SCHEDULES)}")
     parser.add_argument("--seeds", default="1", help="seeds: a comma list or ranges, as 1,2,3 or 1-5 (default: 1)")
-    parser.add_argument("--members", help="instead of --clip-schedules × --seeds: the runs as STRATEGY:SEED,...")
+    parser.add_argument("--members", help="instead of --schedules × --seeds: the runs as STRATEGY:SEED,...")
     parser.add_argument("--out", type=Path, default=Path("runs"), help="the members' run directories go here, "
                         "as OUT/ENV__SCHEDULE__SEED (default: runs)")
     return parser
@@ -430,11 +430,13 @@ def population_parser() -> argparse.ArgumentParser:
 def member_settings(argv: list[str]) -> tuple[argparse.Namespace, list[ppo_clip.Args], list[Path]]:
     """Each member's settings, as ppo_clip.py would resolve them for its strategy and seed, and its run directory;
     UsageError for a population that cannot be made."""
+    if any(word.split("=")[0] == "--clip-schedules" for word in argv):  # the spelling of earlier versions
+        raise runs.UsageError("--clip-schedules is now --schedules, as run_all.sh spells it: --schedules constant")
     population, rest = population_parser().parse_known_args(argv)
     options = runs.build_parser(ppo_clip.Args).parse_args(rest)
     for flag in ("clip_schedule", "seed", "run_dir", "checkpoint", "eval_only"):
         if getattr(options, flag) not in (None, False):
-            raise runs.UsageError(f"{envs.flag(flag)} is not for a population: its members come from --clip-schedules "
+            raise runs.UsageError(f"{envs.flag(flag)} is not for a population: its members come from --schedules "
                                   "and --seeds (or --members), their directories from --out")
     settings, run_dirs = [], []
     for strategy, seed in members_of(population):
@@ -448,7 +450,7 @@ def member_settings(argv: list[str]) -> tuple[argparse.Namespace, list[ppo_clip.
 
 
 def members_of(population: argparse.Namespace) -> list[tuple[str, int]]:
-    """(strategy, seed) of each member: --members, or every strategy of --clip-schedules with every seed of --seeds."""
+    """(strategy, seed) of each member: --members, or every strategy of --schedules with every seed of --seeds."""
     if population.members is not None:
         members = []
         for part in population.members.split(","):
@@ -460,12 +462,12 @@ def members_of(population: argparse.Namespace) -> list[tuple[str, int]]:
         if len(set(members)) < len(members):
             raise runs.UsageError(f"--members {population.members}: a run is given twice")
         return members
-    strategies = population.clip_schedules.split(",")
+    strategies = population.schedules.split(",")
     if unknown := [name for name in strategies if name not in schedules.SCHEDULES]:
-        raise runs.UsageError(f"--clip-schedules: unknown strategy {unknown[0]!r}; choose from "
+        raise runs.UsageError(f"--schedules: unknown strategy {unknown[0]!r}; choose from "
                               f"{', '.join(schedules.SCHEDULES)}")
     if len(set(strategies)) < len(strategies):
-        raise runs.UsageError(f"--clip-schedules {population.clip_schedules}: a strategy is given twice")
+        raise runs.UsageError(f"--schedules {population.schedules}: a strategy is given twice")
     return [(strategy, seed) for strategy in strategies for seed in parse_seeds(population.seeds)]
 
 

@@ -2,7 +2,6 @@
 
     python benchmarks/breakdown.py --task CartPole-v1
     python benchmarks/breakdown.py --task HopperBulletEnv-v0 --sb3-sps 520
-    python benchmarks/breakdown.py --task CarRacing-v3 --against aa15264   # that commit's breakdown, then this one's
 
 One torch thread, sync vector env, the pieces of ppo_clip.py called in a loop: `collect_rollout` (and the part of
 it spent inside the vector env's step), `compute_gae` and `ppo_update` (eager, and with --compile also with its
@@ -12,9 +11,7 @@ The floor is what an iteration would cost if everything but the env and the arit
 of the rollout, plus the time the profiler finds in the kernels of the networks (matrix products, convolutions,
 activations and their gradients) and of Adam during a rollout and an update. Any implementation that runs the same
 networks through the same libraries on the same machine pays at least that. Given SB3's steps/s (from
-throughput.py) it also prints the largest ratio ours/SB3 that the floor leaves possible. With --against COMMIT it
-first runs that commit's own breakdown.py, from a temporary git worktree of it, on the same task and machine: the
-two measured side by side, the earlier one saved beside this one (--json) under "against".
+throughput.py) it also prints the largest ratio ours/SB3 that the floor leaves possible.
 """
 
 from __future__ import annotations
@@ -23,9 +20,7 @@ import argparse
 import dataclasses
 import json
 import platform
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -128,21 +123,6 @@ def breakdown(task: str, repeats: int | None, with_compile: bool) -> dict:
             "gradient_steps": config.update_epochs * (batch_size // config.minibatch_size), **seconds}
 
 
-def breakdown_at(commit: str, task: str, repeats: int | None, with_compile: bool) -> dict:
-    """`commit`'s breakdown.py on `task`, run from a temporary git worktree of that commit: its saved measurement."""
-    with tempfile.TemporaryDirectory() as directory:
-        tree, saved = Path(directory) / "tree", Path(directory) / "breakdown.json"
-        subprocess.run(["git", "worktree", "add", "--detach", str(tree), commit], cwd=ROOT, check=True,
-                       capture_output=True)
-        try:
-            subprocess.run([sys.executable, str(tree / "benchmarks" / "breakdown.py"), "--task", task, "--json",
-                            str(saved), *(["--repeats", str(repeats)] if repeats else []),
-                            *(["--compile"] if with_compile else [])], check=True)
-            return json.loads(saved.read_text())
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT, capture_output=True)
-
-
 def report(result: dict, sb3_sps: float | None) -> str:
     config, batch_size, steps = result["config"], result["batch_size"], result["gradient_steps"]
     per_1000 = {key: value / batch_size * 1e6 for key, value in result.items() if isinstance(value, float)}
@@ -179,12 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compile", action="store_true", help="also time the update with the compiled loss")
     parser.add_argument("--sb3-sps", type=float, help="SB3's steps/s on this task (throughput.py), to compare")
     parser.add_argument("--json", type=Path, help="also write the measurement here (seconds per iteration)")
-    parser.add_argument("--against", metavar="COMMIT", help="first measure COMMIT's breakdown (its own breakdown.py, "
-                        "from a temporary git worktree), saved under 'against'")
     args = parser.parse_args(argv)
     if args.repeats is not None and args.repeats < 1:
         parser.error(f"--repeats must be at least 1, got {args.repeats}")
-    against = breakdown_at(args.against, args.task, args.repeats, args.compile) if args.against else None
     result = breakdown(args.task, args.repeats, args.compile)
     print(report(result, args.sb3_sps))
     if args.json:
@@ -195,8 +172,8 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps({
             "task": config.env_id, "num_envs": config.num_envs, "num_steps": config.num_steps,
             "update_epochs": config.update_epochs, "minibatch_size": config.minibatch_size,
-            **{key: value for key, value in result.items() if key != "config"}, "machine": machine.context(),
-            **({"against": against} if against else {})}, indent=2))
+            **{key: value for key, value in result.items() if key != "config"}, "machine": machine.context()},
+            indent=2))
     return 0
 
 

@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python}
 OUT=benchmarks/measurements
-groups=("${@:-throughput breakdown env-backends carracing population}")
+groups=("${@:-throughput breakdown update-against env-backends carracing population}")
 for group in ${groups[*]}; do
   case $group in
     throughput)
@@ -28,8 +28,12 @@ for group in ${groups[*]}; do
       for task in CartPole-v1 Pendulum-v1 HopperBulletEnv-v0; do
         "$PYTHON" benchmarks/breakdown.py --task "$task" --compile --json "$OUT/breakdown/$task.json"
       done
-      # CarRacing-v3 beside the commit before its update was made faster (aa15264), measured just before it
-      "$PYTHON" benchmarks/breakdown.py --task CarRacing-v3 --against aa15264 --json "$OUT/breakdown/CarRacing-v3.json" ;;
+      "$PYTHON" benchmarks/breakdown.py --task CarRacing-v3 --json "$OUT/breakdown/CarRacing-v3.json" ;;
+    update-against)
+      # CarRacing-v3's update against aa15264's, the commit before it scaled its frames once per update
+      mkdir -p "$OUT/update_against"
+      "$PYTHON" benchmarks/update_against.py --against aa15264 --task CarRacing-v3 --rounds 3 \
+        --json "$OUT/update_against/CarRacing-v3.json" ;;
     env-backends)
       "$PYTHON" benchmarks/env_backends.py --steps 2000 --repeats 3 --json "$OUT/env_backends.json" ;;
     carracing)
@@ -55,8 +59,8 @@ Walker2d-v5 study 8 gymnasium envpool
 HalfCheetah-v5 study 8 gymnasium
 TASKS
       ;;
-    *) echo "measure.sh: unknown group '$group'; choose from throughput, breakdown, env-backends, carracing," \
-         "population" >&2; exit 2 ;;
+    *) echo "measure.sh: unknown group '$group'; choose from throughput, breakdown, update-against, env-backends," \
+         "carracing, population" >&2; exit 2 ;;
   esac
 done
 "$PYTHON" benchmarks/tables.py

@@ -181,18 +181,17 @@ def breakdown_table(measurements: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def against_table(measurements: list[dict]) -> str:
-    """The breakdowns measured with --against: the earlier commit's row, then this one's, and the ratios the two
-    give (the update's seconds, this commit's over the earlier one's)."""
-    lines = ["| task | commit | update | of which in kernels | update / kernels | iteration | floor | "
-             "iteration / floor | update / the earlier commit's |", "|" + "---|" * 9]
-    for m in by_task([m for m in measurements if "against" in m]):
-        for row in (m["against"], m):
-            iteration = row["rollout"] + row["gae"] + row["update"]
-            against = f"**{row['update'] / m['against']['update']:.2f}×**" if row is m else "—"
-            lines.append(f"| {row['task']} | {row['machine']['commit']} | {row['update']:.2f} s | "
-                         f"{row['update_kernels']:.2f} s | {row['update'] / row['update_kernels']:.2f}× | "
-                         f"{iteration:.2f} s | {row['floor']:.2f} s | {iteration / row['floor']:.2f}× | {against} |")
+def update_against_table(measurements: list[dict]) -> str:
+    """update_against.py's measurements: each commit's median update and kernels, and the ratio of the medians."""
+    lines = ["| task | commit | update (median) | timed updates | of which in kernels | update / kernels | "
+             "update / the earlier commit's |", "|" + "---|" * 7]
+    for m in by_task(measurements):
+        for name, commit in (("against", m["against"]), ("this", m["machine"]["commit"])):
+            seconds, kernels = m["update_seconds"][name], m["update_kernels"][name]
+            against = median(seconds) / median(m["update_seconds"]["against"])
+            lines.append(f"| {m['task']} | {commit} | {median(seconds):.2f} s | "
+                         f"{', '.join(f'{value:.1f}' for value in seconds)} s | {kernels:.2f} s | "
+                         f"{median(seconds) / kernels:.2f}× | {f'**{against:.2f}×**' if name == 'this' else '—'} |")
     return "\n".join(lines)
 
 
@@ -254,11 +253,11 @@ def tables(measurements: Path = MEASUREMENTS) -> dict[str, str]:
     if breakdowns := load(measurements / "breakdown"):
         made["breakdown"] = breakdown_table(breakdowns)
         named["where the time goes"] = breakdowns
-        if any("against" in m for m in breakdowns):
-            made["against"] = against_table(breakdowns)
-            named["side by side with an earlier commit"] = [m["against"] for m in breakdowns if "against" in m]
         if throughput:
             made["floor"] = floor_table(throughput, breakdowns)
+    if against := load(measurements / "update_against"):
+        made["update-against"] = update_against_table(against)
+        named["the update against an earlier commit"] = against
     for name, table, title in (("env_backends", env_backends_table, "EnvPool and gymnasium"),
                                ("carracing_frames", carracing_table, "CarRacing's frames")):
         if (path := measurements / f"{name}.json").exists():

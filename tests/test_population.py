@@ -94,8 +94,8 @@ def test_gradients_are_clipped_per_member():
                                           "--eval-episodes", "0"]])
 def test_a_member_is_independent_of_the_others(task, tmp_path):
     # zshape seed 3 in a population of 2 and in one of 5: the same run, to the bit
-    assert train(*task, "--clip-schedules", "constant,zshape", "--seeds", "3", "--out", tmp_path / "two") == 0
-    assert train(*task, "--clip-schedules", "zshape", "--seeds", "1-5", "--out", tmp_path / "five") == 0
+    assert train(*task, "--schedules", "constant,zshape", "--seeds", "3", "--out", tmp_path / "two") == 0
+    assert train(*task, "--schedules", "zshape", "--seeds", "1-5", "--out", tmp_path / "five") == 0
     env_id = task[1]
     for name in ("episodes.csv", "updates.csv"):
         two = (tmp_path / "two" / f"{env_id}__zshape__3" / name).read_bytes()
@@ -108,7 +108,7 @@ def test_async_envs_train_each_member_as_sync_envs_do(tmp_path):
     # --vector-env async: each member's envs in worker processes of their own, all stepped at once; the same episodes
     # and updates as the sync envs stepped one member after another
     for vector_env in ("sync", "async"):
-        assert train(*SMALL, "--num-envs", "2", "--minibatch-size", "64", "--clip-schedules", "constant,zshape",
+        assert train(*SMALL, "--num-envs", "2", "--minibatch-size", "64", "--schedules", "constant,zshape",
                      "--seeds", "1", "--vector-env", vector_env, "--out", tmp_path / vector_env) == 0
     for name in ("CartPole-v1__constant__1/episodes.csv", "CartPole-v1__zshape__1/updates.csv"):
         assert (tmp_path / "sync" / name).read_bytes() == (tmp_path / "async" / name).read_bytes(), name
@@ -116,7 +116,7 @@ def test_async_envs_train_each_member_as_sync_envs_do(tmp_path):
 
 @pytest.mark.slow
 def test_each_member_is_a_run(tmp_path, cli):
-    assert train(*SMALL[:-2], "--eval-episodes", "2", "--clip-schedules", "movavg", "--seeds", "1,2",
+    assert train(*SMALL[:-2], "--eval-episodes", "2", "--schedules", "movavg", "--seeds", "1,2",
                  "--out", tmp_path) == 0
     run_dir = tmp_path / "CartPole-v1__movavg__2"
     assert {"config.json", "episodes.csv", "updates.csv", "summary.json", "eval.json", "checkpoint.pt"} <= {
@@ -158,8 +158,10 @@ def start_population(*args):
 
 @pytest.mark.parametrize("flags, message", [
     (["--seeds", "1,1"], "--seeds 1,1: a seed is given twice"),
-    (["--clip-schedules", "zshape,zshape"], "a strategy is given twice"),
-    (["--clip-schedules", "cosine"], "--clip-schedules: unknown strategy 'cosine'"),
+    (["--schedules", "zshape,zshape"], "a strategy is given twice"),
+    (["--schedules", "cosine"], "--schedules: unknown strategy 'cosine'"),
+    (["--clip-schedules", "constant,zshape"], "--clip-schedules is now --schedules"),  # run_all.sh's one spelling
+    (["--clip-schedules=zshape"], "--clip-schedules is now --schedules"),
     (["--seed", "3"], "--seed is not for a population"),
     (["--env-id", "CarRacing-v3"], "a population trains vector observations"),
     (["--env-id", "NoSuchEnv-v0"], "--env-id 'NoSuchEnv-v0' is not a registered gymnasium environment"),
