@@ -1,13 +1,14 @@
 """Interrupted runs: Ctrl-C and crashes leave a usable checkpoint, and --resume ends where an uninterrupted run ends."""
 
 import json
+import shutil
 import signal
 
 import pytest
 import torch
 
 import runs
-from conftest import assert_same_run, checkpoint_step, episode_rows, finish, scalars, start, wait_until
+from conftest import ROOT, assert_same_run, checkpoint_step, episode_rows, finish, scalars, start, wait_until
 
 pytestmark = pytest.mark.slow  # trains, starts processes or runs the grid
 
@@ -83,3 +84,36 @@ def test_resume_of_box2d_and_pybullet_tasks_continues_with_new_episodes(env_id, 
     steps = [int(line.split(",")[0]) for line in (run_dir / "episodes.csv").read_text().splitlines()[1:]]
     assert steps == sorted(steps) and steps
     assert clip_range_steps(run_dir) == [128 * k for k in range(1, 101)]
+
+
+# Runs stopped mid-run by aa15264's code (tests/fixtures/aa15264/README.md), made on this CPU with these kernels.
+OLD_CHECKPOINTS = ROOT / "tests" / "fixtures" / "aa15264"
+OLD_MACHINE = {"cpu": "AMD EPYC", "cpu_capability": "AVX2"}
+
+
+@pytest.mark.parametrize("name, flags", [
+    ("CartPole-v1__movavg__5", ["--env-id", "CartPole-v1", "--total-timesteps", "16384", "--clip-schedule", "movavg",
+                                "--seed", "5"]),
+    ("Hopper-v5__zshape__2", ["--env-id", "Hopper-v5", "--time-feature", "--total-timesteps", "4096", "--num-steps",
+                              "256", "--minibatch-size", "64", "--net-arch", "32,32", "--clip-schedule", "zshape",
+                              "--seed", "2"]),
+])
+def test_a_checkpoint_written_at_aa15264_resumes_to_the_uninterrupted_run(name, flags, tmp_path):
+    run_dir = tmp_path / name
+    shutil.copytree(OLD_CHECKPOINTS / name, run_dir)
+    saved = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert not saved["finished"] and saved["env_state"] is not None and 0 < saved["global_step"] < 4096 * 4
+    kept = [line for line in (run_dir / "episodes.csv").read_text().splitlines()[1:]
+            if int(line.split(",")[0]) <= saved["global_step"]]
+
+    code, _, err = finish(start("--resume", "--run-dir", run_dir))
+    assert code == 0, err
+    code, _, err = finish(start(*flags, "--run-dir", tmp_path / "reference"))
+    assert code == 0, err
+    resumed = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert resumed["finished"] and resumed["config"] == saved["config"]
+    assert (run_dir / "episodes.csv").read_text().splitlines()[1:len(kept) + 1] == kept  # the saved part, as it was
+    old, new = json.loads((run_dir / "summary.json").read_text())["sessions"]
+    assert "commit" not in old and new["from_step"] == saved["global_step"]
+    if {"cpu": runs.cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability()} == OLD_MACHINE:
+        assert_same_run(run_dir, tmp_path / "reference")  # on the CPU that made it: the uninterrupted run, exactly
