@@ -4,7 +4,7 @@
     python grid.py task DIR N       make run N (0-based) of the task list in DIR: what a Slurm array task runs
 
 Tasks and budgets come from envs.py, strategies from schedules.py, run directories and their status from runs.py,
-each run's settings (checked before any run starts) from ppo_clip.Args through runs.run_settings.
+each run's settings (checked before any run starts) from ppo_clip.Args through configuration.run_settings.
 Each run is one ppo_clip.py process, made here (--jobs at a time) or by one task of a Slurm job array. A run decides
 only when it starts whether to resume (start_flags), so that rerunning the same command, or a Slurm task that starts
 hours after it was submitted, continues whatever its directory holds by then.
@@ -28,11 +28,15 @@ import time
 from pathlib import Path
 
 try:
+    import configuration
     import envs
     import runs
     import schedules
+    import tasks
+    from configuration import (
+        UsageError,  # a bad option: one line, 'run_all.sh: error: ...', exit code 2, nothing written
+    )
     from ppo_clip import Args
-    from runs import UsageError  # a bad option: one line, 'run_all.sh: error: ...', exit code 2, nothing written
 except ImportError as error:  # run_all.sh's one-line error, not a traceback, for a Python without the packages
     print(f"run_all.sh: error: {sys.executable} cannot import the project's modules ({error}); give --python the "
           "Python of the project's environment", file=sys.stderr)
@@ -85,12 +89,12 @@ class SbatchFlag(argparse.Action):
 
 def option_parser() -> OptionParser:
     """Every run_all.sh option, its default and its help, once."""
-    allowed, strategies = ", ".join(envs.study_tasks(extensions=True)), ", ".join(schedules.SCHEDULES)
+    allowed, strategies = ", ".join(tasks.study_tasks(extensions=True)), ", ".join(schedules.SCHEDULES)
     parser = OptionParser(prog="bash run_all.sh", add_help=False, allow_abbrev=False,
                           formatter_class=argparse.RawDescriptionHelpFormatter)
     add = parser.add_argument
     add("-h", "--help", action="store_true", help="show this help and exit")
-    add("--envs", metavar="LIST", default=",".join(envs.study_tasks()),
+    add("--envs", metavar="LIST", default=",".join(tasks.study_tasks()),
         help="comma list of tasks (default: the study's nine; the MuJoCo tasks, which extend the study, run only when "
              f"named); allowed: {allowed}")
     add("--schedules", metavar="LIST", default=",".join(schedules.SCHEDULES),
@@ -117,7 +121,7 @@ def option_parser() -> OptionParser:
         help="the runs' envs (default: %(default)s); envpool: EnvPool's, for the tasks it runs "
              f"({', '.join(envs.ENVPOOL_TASKS)}), in OUT/ENV__SCHEDULE__SEED__envpool")
     add("--settings", metavar="NAME", default="study",
-        help=f"the tasks' settings: study (the default) or {', '.join(envs.NAMED_SETTINGS)}, for the tasks they cover "
+        help=f"the tasks' settings: study (the default) or {', '.join(tasks.NAMED_SETTINGS)}, for the tasks they cover "
              "(python ppo_clip.py --help lists them), in OUT/ENV__SCHEDULE__SEED__NAME")
     add("--runs-per-process", metavar="N", default="1",
         help="train up to N runs of a task that have no checkpoint in one process (population.py): each is the run it "
@@ -198,7 +202,7 @@ def no_repeats(flag: str, items: list[str], key=str) -> None:
 def check(given: dict) -> Grid:
     """The options checked, every one of them before anything starts; UsageError names the flag and what it allows.
     (--python is run_all.sh's: it has started this Python with it, so sys.executable is that Python.)"""
-    all_envs, all_schedules = envs.study_tasks(extensions=True), list(schedules.SCHEDULES)
+    all_envs, all_schedules = tasks.study_tasks(extensions=True), list(schedules.SCHEDULES)
     allowed_envs, allowed_schedules = ", ".join(all_envs), ", ".join(all_schedules)
     env_ids = listed("--envs", given["envs"], f"allowed: {allowed_envs}")
     strategies = listed("--schedules", given["schedules"], f"allowed: {allowed_schedules}")
@@ -219,13 +223,13 @@ def check(given: dict) -> Grid:
     if env_backend not in ("gymnasium", "envpool"):
         raise UsageError(f"--env-backend: '{env_backend}'; allowed: gymnasium, envpool")
     named = given["settings"]
-    if named not in ("study", *envs.NAMED_SETTINGS):
-        raise UsageError(f"--settings: '{named}'; allowed: study, {', '.join(envs.NAMED_SETTINGS)}")
+    if named not in ("study", *tasks.NAMED_SETTINGS):
+        raise UsageError(f"--settings: '{named}'; allowed: study, {', '.join(tasks.NAMED_SETTINGS)}")
     for env_id, strategy in itertools.product(env_ids, strategies):  # as ppo_clip.py will check each run
         try:
-            runs.run_settings(Args, env_id, {"clip_schedule": strategy, "env_backend": env_backend,
+            configuration.run_settings(Args, env_id, {"clip_schedule": strategy, "env_backend": env_backend,
                                              "settings": named})
-        except (ValueError, envs.MissingPackage) as error:
+        except (ValueError, tasks.MissingPackage) as error:
             raise UsageError(f"--envs {env_id} with --schedules {strategy}: ppo_clip.py would refuse its runs, with "
                              f"the task's settings: {error}") from None
     jobs = given["jobs"]
@@ -268,7 +272,7 @@ def grid_runs(grid: Grid) -> list[PlannedRun]:
     """Every run of the grid, task by task, then strategy, then seed."""
     made = []
     for env_id in grid.env_ids:
-        budget = max(1, round(envs.task_settings(env_id, grid.settings)["total_timesteps"] * float(grid.scale)))
+        budget = max(1, round(tasks.task_settings(env_id, grid.settings)["total_timesteps"] * float(grid.scale)))
         for strategy in grid.schedules:
             for seed in grid.seeds:
                 name = runs.default_run_dir(env_id, strategy, seed, runs.variant_suffix(
@@ -358,7 +362,7 @@ def saved_population(run_dir: Path) -> tuple[list[str], int | None]:
     run), and the step of its checkpoint."""
     try:
         state = runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume")
-    except runs.UsageError:
+    except UsageError:
         return [], None
     return state.get("sessions", [{}])[-1].get("population_members", []), state.get("global_step")
 
@@ -384,7 +388,7 @@ def pack(grid: Grid, pending: list[PlannedRun], found: dict[Path, str]) -> list[
     for run in pending:
         if run.run_dir in packed:
             continue
-        if found[run.run_dir] not in ("absent", "started") or envs.task_settings(run.env_id,
+        if found[run.run_dir] not in ("absent", "started") or tasks.task_settings(run.env_id,
                                                                                    grid.settings).get("pixels"):
             tasks.append(Task([run.run_dir], run.command))
         else:

@@ -46,10 +46,13 @@ import torch
 import torch.nn as nn
 from torch.func import functional_call, stack_module_state, vmap
 
+import configuration
 import envs
 import ppo_clip
 import runs
 import schedules
+import tasks
+from configuration import UsageError
 
 # The gradients' views (StackedAgent) have the strides of the parameters they belong to, which is what the update
 # wants; autograd warns that a non-dense parameter's gradient "may impair performance" all the same.
@@ -408,15 +411,15 @@ def parse_seeds(text: str) -> list[int]:
     for part in text.split(","):
         low, _, high = part.partition("-")
         if not (low.isdigit() and (not high or high.isdigit())):
-            raise runs.UsageError(f"--seeds: {part!r} is not a seed (an integer >= 0) or a range like 1-5")
+            raise UsageError(f"--seeds: {part!r} is not a seed (an integer >= 0) or a range like 1-5")
         seeds += range(int(low), int(high or low) + 1)
     if len(set(seeds)) < len(seeds):
-        raise runs.UsageError(f"--seeds {text}: a seed is given twice (each member is a different run)")
+        raise UsageError(f"--seeds {text}: a seed is given twice (each member is a different run)")
     return seeds
 
 
 def population_parser() -> argparse.ArgumentParser:
-    parser = runs.Parser(prog="population.py", description=__doc__.split("\n\n")[0], add_help=False,
+    parser = configuration.Parser(prog="population.py", description=__doc__.split("\n\n")[0], add_help=False,
                          allow_abbrev=False)
     parser.add_argument("--schedules", default="constant",
                         help=f"comma list of strategies (default: constant): {', '.join(schedules.SCHEDULES)}")
@@ -431,20 +434,20 @@ def member_settings(argv: list[str]) -> tuple[argparse.Namespace, list[ppo_clip.
     """Each member's settings, as ppo_clip.py would resolve them for its strategy and seed, and its run directory;
     UsageError for a population that cannot be made."""
     if any(word.split("=")[0] == "--clip-schedules" for word in argv):  # the spelling of earlier versions
-        raise runs.UsageError("--clip-schedules is now --schedules, as run_all.sh spells it: --schedules constant")
+        raise UsageError("--clip-schedules is now --schedules, as run_all.sh spells it: --schedules constant")
     population, rest = population_parser().parse_known_args(argv)
-    options = runs.build_parser(ppo_clip.Args).parse_args(rest)
+    options = configuration.build_parser(ppo_clip.Args).parse_args(rest)
     for flag in ("clip_schedule", "seed", "run_dir", "checkpoint", "eval_only"):
         if getattr(options, flag) not in (None, False):
-            raise runs.UsageError(f"{envs.flag(flag)} is not for a population: its members come from --schedules "
+            raise UsageError(f"{tasks.flag(flag)} is not for a population: its members come from --schedules "
                                   "and --seeds (or --members), their directories from --out")
     settings, run_dirs = [], []
     for strategy, seed in members_of(population):
-        args = runs.resolve_args(ppo_clip.Args, argparse.Namespace(**{**vars(options), "clip_schedule": strategy,
-                                                                       "seed": seed}))
+        member = argparse.Namespace(**{**vars(options), "clip_schedule": strategy, "seed": seed})
+        args = configuration.resolve_args(ppo_clip.Args, member)
         settings.append(args)
         run_dirs.append(population.out / runs.default_run_dir(args.env_id, strategy, seed,
-                                                              runs.variant_suffix(runs.saved_settings(args))).name)
+                                                              runs.variant_suffix(configuration.saved_settings(args))).name)
     check_members(settings)
     return options, settings, run_dirs
 
@@ -456,32 +459,32 @@ def members_of(population: argparse.Namespace) -> list[tuple[str, int]]:
         for part in population.members.split(","):
             strategy, _, seed = part.partition(":")
             if strategy not in schedules.SCHEDULES or not seed.isdigit():
-                raise runs.UsageError(f"--members: {part!r} is not STRATEGY:SEED with a strategy of "
+                raise UsageError(f"--members: {part!r} is not STRATEGY:SEED with a strategy of "
                                       f"{', '.join(schedules.SCHEDULES)} and a seed >= 0")
             members.append((strategy, int(seed)))
         if len(set(members)) < len(members):
-            raise runs.UsageError(f"--members {population.members}: a run is given twice")
+            raise UsageError(f"--members {population.members}: a run is given twice")
         return members
     strategies = population.schedules.split(",")
     if unknown := [name for name in strategies if name not in schedules.SCHEDULES]:
-        raise runs.UsageError(f"--schedules: unknown strategy {unknown[0]!r}; choose from "
+        raise UsageError(f"--schedules: unknown strategy {unknown[0]!r}; choose from "
                               f"{', '.join(schedules.SCHEDULES)}")
     if len(set(strategies)) < len(strategies):
-        raise runs.UsageError(f"--schedules {population.schedules}: a strategy is given twice")
+        raise UsageError(f"--schedules {population.schedules}: a strategy is given twice")
     return [(strategy, seed) for strategy in strategies for seed in parse_seeds(population.seeds)]
 
 
 def check_members(settings: list[ppo_clip.Args]) -> None:
     """Members train together only if they differ in nothing but MEMBER_SETTINGS, on a task a population runs."""
-    first = runs.saved_settings(settings[0])
+    first = configuration.saved_settings(settings[0])
     for args in settings[1:]:
-        if differ := [key for key, value in runs.saved_settings(args).items()
+        if differ := [key for key, value in configuration.saved_settings(args).items()
                       if key not in MEMBER_SETTINGS and value != first[key]]:
-            raise runs.UsageError("the members' settings must differ only in seed and strategy; these differ: "
-                                  + ", ".join(envs.flag(key) for key in differ))
+            raise UsageError("the members' settings must differ only in seed and strategy; these differ: "
+                                  + ", ".join(tasks.flag(key) for key in differ))
     args = settings[0]
     if args.pixels:
-        raise runs.UsageError(f"--env-id {args.env_id}: a population trains vector observations; pixel tasks "
+        raise UsageError(f"--env-id {args.env_id}: a population trains vector observations; pixel tasks "
                               "(--pixels, CarRacing) run as single runs")
 
 
@@ -490,8 +493,8 @@ def make_member(args: ppo_clip.Args, run_dir: Path, checkpoint: dict | None, dev
     initial weights seeded by its seed (as ppo_clip.train does), and its own random stream after that."""
     if checkpoint is not None:
         saved = runs.saved_config(checkpoint, f"--resume: checkpoint {run_dir / 'checkpoint.pt'}")
-        if saved != runs.saved_settings(args):
-            raise runs.UsageError(f"--resume: {run_dir} holds a run with other settings than this member's")
+        if saved != configuration.saved_settings(args):
+            raise UsageError(f"--resume: {run_dir} holds a run with other settings than this member's")
     torch.manual_seed(args.seed)
     generator = torch.Generator(device).manual_seed(args.seed)  # on the device that draws the samples
     run = runs.Run(args, run_dir, checkpoint, generator)
@@ -510,16 +513,16 @@ def prepare(settings, run_dirs, resume: bool, overwrite: bool) -> list[dict | No
     if resume:
         status = {run_dir: runs.run_status(run_dir) for run_dir in run_dirs}
         if not_interrupted := [f"{run_dir} ({found})" for run_dir, found in status.items() if found != "interrupted"]:
-            raise runs.UsageError(f"--resume continues an interrupted population; not interrupted: "
+            raise UsageError(f"--resume continues an interrupted population; not interrupted: "
                                   f"{', '.join(not_interrupted)}")
         checkpoints = [runs.load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint") for run_dir in run_dirs]
         if len(steps := {checkpoint["global_step"] for checkpoint in checkpoints}) > 1:
-            raise runs.UsageError(f"--resume: the members' checkpoints are at different steps ({sorted(steps)}): "
+            raise UsageError(f"--resume: the members' checkpoints are at different steps ({sorted(steps)}): "
                                   "they were not one population; resume each as a single run")
         return checkpoints
     if held := [run_dir for run_dir in run_dirs if runs.run_files(run_dir)
                 and (not overwrite or runs.run_status(run_dir) != "started")]:
-        raise runs.UsageError(f"{held[0]} already holds a run: a population packs only runs that have not started "
+        raise UsageError(f"{held[0]} already holds a run: a population packs only runs that have not started "
                               "(continue an interrupted population with --resume, a single run with ppo_clip.py "
                               "--resume; --overwrite starts over only members that have no checkpoint)")
     for args, run_dir in zip(settings, run_dirs, strict=True):
@@ -540,13 +543,13 @@ def main(argv: list[str] | None = None) -> int:
         options, settings, run_dirs = member_settings(argv)
         device = runs.resolve_device(options.device)
         if len(set(run_dirs)) < len(run_dirs):
-            raise runs.UsageError("two members would share a run directory")
+            raise UsageError("two members would share a run directory")
         if options.resume and options.overwrite:
-            raise runs.UsageError("--resume and --overwrite exclude each other")
+            raise UsageError("--resume and --overwrite exclude each other")
         checkpoints = prepare(settings, run_dirs, options.resume, options.overwrite)
         torch.set_num_threads(settings[0].torch_threads)
         members = [make_member(*member, device) for member in zip(settings, run_dirs, checkpoints, strict=True)]
-    except (runs.UsageError, ValueError, envs.MissingPackage) as error:
+    except (UsageError, ValueError, tasks.MissingPackage) as error:
         print(f"population.py: error: {error}", file=sys.stderr)
         return 2
     args = settings[0]

@@ -32,9 +32,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+import configuration
 import envs
 import runs
-from runs import sde_sample_freq, setting
+import tasks
+from configuration import sde_sample_freq, setting
 from schedules import FLOOR, SCHEDULES, clip_end_help, make_clip_schedule
 
 # ==== 1. Args ==================================================================================================
@@ -46,10 +48,10 @@ TASK, PPO, MODEL = "task and clipping strategy", "PPO hyperparameters", "network
 
 
 @dataclass
-class Args(runs.RunOptions):
+class Args(configuration.RunOptions):
     """Every setting of a run, with its default and its --help line: the field num_envs is the flag --num-envs. The
-    study's tasks replace the defaults with theirs (envs.STUDY_SETTINGS); the defaults are Stable-Baselines3's PPO,
-    for any other gymnasium environment. How to run it (run directory, evaluation, device): runs.RunOptions."""
+    study's tasks replace the defaults with theirs (tasks.STUDY_SETTINGS); the defaults are Stable-Baselines3's PPO,
+    for any other gymnasium environment. How to run it (run directory, evaluation, device): RunOptions."""
 
     env_id: str = setting(TASK, "CartPole-v1", "gymnasium id; the tasks listed below get their settings")
     clip_schedule: str = setting(TASK, "constant", "how ε changes during training", choices=SCHEDULES)
@@ -65,8 +67,8 @@ class Args(runs.RunOptions):
                                          "bootstrap: as a termination, as the study's SB3 (< 1.4.0) did, in run "
                                          f"directories ending in {runs.NO_BOOTSTRAP_SUFFIX}")
     seed: int = setting(TASK, 1, "seeds torch and the environments", low=0)
-    settings: Literal[("study", *envs.NAMED_SETTINGS)] = setting(TASK, "study", "the task's settings: the study's "
-                                                                 "(below), or other named ones (envs.NAMED_SETTINGS)")
+    settings: Literal[("study", *tasks.NAMED_SETTINGS)] = setting(TASK, "study", "the task's settings: the study's "
+                                                                 "(below), or other named ones (tasks.NAMED_SETTINGS)")
     env_backend: Literal["gymnasium", "envpool"] = setting(TASK, "gymnasium", "envpool: EnvPool's C++ vector env "
                                                            f"(envs.ENVPOOL_TASKS), in directories ending in "
                                                            f"{runs.ENVPOOL_SUFFIX}")

@@ -51,7 +51,7 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
     clipped_objective.png     the clipped objective against r for Â > 0 and Â < 0 at a few t
     report.md                 all tables, and the runs that are missing or incomplete
 
-The tasks, strategies and task groups come from envs.study_tasks(), schedules.SCHEDULES and envs.TASK_GROUPS:
+The tasks, strategies and task groups come from tasks.study_tasks(), schedules.SCHEDULES and tasks.TASK_GROUPS:
 a strategy or task registered there appears in every table and figure. Returns are the raw environment returns
 that the runs logged. Std is the sample std over seeds (ddof 1). A run counts only when it finished; the report
 names every run that is missing (another run has its task, strategy and seed values, but it is not there) or
@@ -75,7 +75,6 @@ import re
 import sys
 from pathlib import Path
 
-from envs import TASK_GROUPS
 from reporting.figures import learning_curves, objective_figure, schedule_figure
 from reporting.finished import (
     FinishedRun,
@@ -92,6 +91,7 @@ from reporting.robots import mujoco_study_table, robot_improvement_tables
 from reporting.tables import TABLES, Variant, backend_table, comparison_table, gait_table, headline_table
 from reporting.twins import twins_table
 from schedules import SCHEDULES
+from tasks import TASK_GROUPS
 
 README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:[^|\n].*\n\n)?(?:\|.*\n)*\n*")
 

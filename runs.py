@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
-import functools
 import json
 import os
 import platform
@@ -24,19 +22,21 @@ import signal
 import subprocess
 import sys
 import time
-import typing
 from collections import deque
 from importlib import metadata
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+import configuration
+import env_state
 import envs
 import schedules
+import tasks
+from configuration import UsageError, saved_settings
 
 CHECKPOINT_FORMAT = "ppo_clip/1"
 NO_BOOTSTRAP_SUFFIX = "__no-truncation-bootstrap"  # run directories of --no-truncation-bootstrap runs
@@ -59,232 +59,6 @@ UPDATE_TAGS = {"clip_range": "charts/clip_range", "learning_rate": "charts/learn
                                                       "explained_variance")}, "action_std": "policy/action_std"}
 UPDATE_COLUMNS = ("global_step", *UPDATE_TAGS)
 
-RUNNING_GROUP = "run directory, evaluation, hardware"  # the fields of Args that say how to run, not what
-
-
-class UsageError(Exception):
-    """A bad input: reported as one line naming the flag or file, before anything on disk is touched."""
-
-
-def setting(group: str, default, help, **parse):
-    """A field of ppo_clip.Args, typed by its annotation (its flag parses X | None as X, Literal[...] as one of its
-    values, bool as --flag/--no-flag, list[int] as 64,64). `help`: the --help line, or a function that gives it when
-    --help is built. `parse`: what the type cannot say: low, high, low_open (the range, which every instance checks:
-    RunOptions.__post_init__), choices (a registry that grows at run time), parser (values that no type describes),
-    action="store_true" (no --no- flag)."""
-    metadata = {"group": group, "help": help, **parse}
-    if isinstance(default, list):  # each instance gets its own list
-        return dataclasses.field(default_factory=lambda: list(default), metadata=metadata)
-    return dataclasses.field(default=default, metadata=metadata)
-
-
-@functools.cache
-def field_types(args_class) -> dict:
-    """Each field's type, from its annotation, with X | None as X."""
-    kinds = typing.get_type_hints(args_class)
-    for name, kind in kinds.items():
-        if type(None) in typing.get_args(kind):
-            (kinds[name],) = (arg for arg in typing.get_args(kind) if arg is not type(None))
-    return kinds
-
-
-@dataclasses.dataclass
-class RunOptions:
-    """The flags that say how to run, not what: ppo_clip.Args inherits them; they are not saved with the run."""
-
-    run_dir: Path | None = setting(RUNNING_GROUP, None, "where the run is written (default: runs/ENV__SCHEDULE__SEED)")
-    resume: bool = setting(RUNNING_GROUP, False, "continue the interrupted run in --run-dir", action="store_true")
-    overwrite: bool = setting(RUNNING_GROUP, False, "replace a run already in --run-dir", action="store_true")
-    checkpoint_interval: float = setting(RUNNING_GROUP, 300.0, "seconds between checkpoints; 0 writes one every "
-                                         "iteration", low=0)
-    eval_episodes: int = setting(RUNNING_GROUP, 10, "episodes of the deterministic policy after training; 0 skips "
-                                 "it", low=0)
-    capture_video: bool = setting(RUNNING_GROUP, False, "record the evaluation episodes as MP4 files in "
-                                  "RUN_DIR/videos (works headless)", action="store_true")
-    checkpoint: Path | None = setting(RUNNING_GROUP, None, "with --eval-only: the checkpoint to evaluate")
-    eval_only: bool = setting(RUNNING_GROUP, False, "evaluate --checkpoint and exit, without training",
-                              action="store_true")
-    device: str = setting(RUNNING_GROUP, "cpu", "torch device: cpu, cuda, cuda:N or auto (cpu is the fastest for "
-                          "these small networks)")
-    torch_threads: int = setting(RUNNING_GROUP, 1, "torch CPU threads", low=1)
-    vector_env: typing.Literal["sync", "async"] = setting(RUNNING_GROUP, "sync", "step the envs in this process or one "
-                                                   "process each")
-    compile: bool = setting(RUNNING_GROUP, False, "torch.compile the minibatch loss and its backward pass: faster "
-                            "gradient steps for the 64x64 MLP tasks, after a compilation that pays off on long runs "
-                            "(benchmarks/README.md)", action="store_true")
-    progress: bool | None = setting(RUNNING_GROUP, None, "show a progress bar (default: when stderr is a terminal)")
-
-    def __post_init__(self):
-        """Each field in its declared range, and whole where it is an int, however the settings were made (flags, a
-        resumed run's config, code): ValueError naming the flag."""
-        for field in (field for field in dataclasses.fields(self) if getattr(self, field.name) is not None):
-            value, meta, name = getattr(self, field.name), field.metadata, envs.flag(field.name)
-            if field_types(type(self))[field.name] is int and value != int(value):
-                raise ValueError(f"{name} must be an integer, got {value}")
-            low, high, low_open = meta.get("low"), meta.get("high"), meta.get("low_open", False)
-            if low is not None and (value < low or (low_open and value == low)):
-                raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value}")
-            if high is not None and value > high:
-                raise ValueError(f"{name} must be <= {high}, got {value}")
-
-
-# ==============================================================================================================
-# Flags: argparse built from the fields of Args
-# ==============================================================================================================
-
-
-class Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise UsageError(message)
-
-
-def number(kind):
-    """An argparse type for an int or a float (ints accept 1e6 and 100_000); RunOptions checks the range."""
-
-    def parse(text):
-        try:
-            value = float(text.replace("_", ""))
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if kind is int and value != int(value):
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}")
-        return kind(value)
-
-    return parse
-
-
-def layer_sizes(text):
-    """'64,64' → [64, 64]; 'none' → [] (the heads read the features directly, as for the CNN)."""
-    if text.strip().lower() in ("", "none"):
-        return []
-    try:
-        sizes = [int(size) for size in text.split(",")]
-    except ValueError:
-        sizes = [0]
-    if min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive layer sizes such as 64,64, or none; "
-                                         f"got {text!r}")
-    return sizes
-
-
-def sde_sample_freq(text):
-    value = number(int)(text)
-    if value == 0 or value < -1:
-        raise argparse.ArgumentTypeError(f"must be -1 (once per rollout) or >= 1, got {text!r}")
-    return value
-
-
-PARSERS = {int: number(int), float: number(float), list: layer_sizes, Path: Path, str: str}
-
-
-def run_fields(args_class) -> list[str]:
-    """The fields that define a run: they go into config.json, and a resumed run keeps them."""
-    return [f.name for f in dataclasses.fields(args_class) if f.metadata["group"] != RUNNING_GROUP]
-
-
-def build_parser(args_class) -> Parser:
-    """One flag per field of `args_class` (--num-envs for num_envs), of its annotation's type, with its help line.
-
-    The flags of the run's settings default to None, which `resolve_args` reads as "the task's study setting, else
-    the field's default"; the flags of how to run it default to the field's default.
-    """
-    task_keys = {key for settings in envs.STUDY_SETTINGS.values() for key in settings}
-    defaults = dataclasses.asdict(args_class())
-    parser = Parser(
-        prog="ppo_clip.py",
-        description="PPO-Clip with a time-dependent clipping range. Flags marked 'the study's value' default to the "
-        "task's settings in the study (envs.py, docs/method.md), listed below.",
-        epilog=envs.settings_help(defaults), formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    groups = {}
-    # The run's settings in the order Args declares them, then how to run it (the inherited RunOptions).
-    for field in sorted(dataclasses.fields(args_class), key=lambda field: field.metadata["group"] == RUNNING_GROUP):
-        meta, kind, default = field.metadata, field_types(args_class)[field.name], defaults[field.name]
-        group = groups.get(meta["group"]) or groups.setdefault(meta["group"], parser.add_argument_group(meta["group"]))
-        shown = envs.shown(default)
-        note = (f"(default: the study's value for --env-id; otherwise {shown})" if field.name in task_keys
-                else "" if default is None or meta.get("action") == "store_true" else f"(default: {shown})")
-        help_line = meta["help"]() if callable(meta["help"]) else meta["help"]
-        kwargs = {"help": f"{help_line} {note}".strip().replace("%", "%%")}
-        if kind is bool:
-            kwargs["action"] = meta.get("action", argparse.BooleanOptionalAction)
-        else:
-            literal = typing.get_args(kind) if typing.get_origin(kind) is typing.Literal else None
-            kwargs.update(type=str if literal else meta.get("parser") or PARSERS[typing.get_origin(kind) or kind],
-                          choices=literal or meta.get("choices"))
-        if meta["group"] == RUNNING_GROUP:
-            kwargs["default"] = default
-        group.add_argument(envs.flag(field.name), dest=field.name, **kwargs)
-    return parser
-
-
-# ==============================================================================================================
-# Validation
-# ==============================================================================================================
-
-
-def running_options(args_class, options: argparse.Namespace) -> dict:
-    """The flags of how to run (RunOptions), as parsed."""
-    settings = set(run_fields(args_class))
-    return {key: value for key, value in vars(options).items() if key not in settings}
-
-
-def given_settings(args_class, options: argparse.Namespace) -> dict:
-    """The run settings given on the command line, with an article's task id mapped."""
-    given = {key: getattr(options, key) for key in run_fields(args_class) if getattr(options, key) is not None}
-    if "env_id" in given:
-        given["env_id"] = envs.gymnasium_id(given["env_id"])
-    return given
-
-
-def run_settings(args_class, env_id: str, given: dict):
-    """The settings of a run of `env_id` (a registered gymnasium id): `given` (fields) over the task's study settings
-    over the field defaults, with the values that its strategy resolved from them (for config.json). ValueError naming
-    the flags: a setting out of range, or settings that make_clip_schedule refuses. grid.py checks its runs here."""
-    args = args_class(**{**envs.task_settings(env_id, given.get("settings", "study")), **given, "env_id": env_id})
-    envs.check_backend(args)
-    schedule = schedules.make_clip_schedule(args)
-    args.clip_end = getattr(schedule, "clip_end", args.clip_end)
-    args.clip_lower = getattr(schedule, "lower", args.clip_lower)
-    args.clip_upper = getattr(schedule, "upper", args.clip_upper)
-    return args
-
-
-def resolve_args(args_class, options: argparse.Namespace):
-    """The run's settings: given flags over the task's study settings over the field defaults, validated."""
-    given = given_settings(args_class, options)
-    try:
-        env_id = envs.resolve_env_id(given.get("env_id", args_class.env_id))
-        args = run_settings(args_class, env_id, {**given, **running_options(args_class, options)})
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    if args.pixels and args.normalize:
-        raise UsageError("--pixels with --normalize: the frames stay uint8 for the CNN, which scales them by 1/255; "
-                         "normalised observations would not fit; pass --no-normalize")
-    batch_size = args.num_envs * args.num_steps
-    if args.minibatch_size > batch_size:
-        raise UsageError(f"--minibatch-size {args.minibatch_size} is larger than the batch --num-envs × "
-                         f"--num-steps = {batch_size}; it must be at most {batch_size}")
-    if batch_size % args.minibatch_size:
-        raise UsageError(f"--minibatch-size {args.minibatch_size} does not divide the batch --num-envs × "
-                         f"--num-steps = {batch_size}; divisors near it: "
-                         f"{', '.join(map(str, nearby_divisors(batch_size, args.minibatch_size)))}")
-    probe = gym.make(env_id)
-    try:
-        envs.check_spaces(probe.observation_space, probe.action_space, env_id, args.pixels)
-    except ValueError as error:
-        raise UsageError(str(error)) from None
-    finally:
-        probe.close()
-    if args.use_sde and not isinstance(probe.action_space, gym.spaces.Box):
-        raise UsageError(f"--use-sde needs continuous (Box) actions; --env-id {env_id} has {probe.action_space}; "
-                         "pass --no-use-sde")
-    return args
-
-
-def nearby_divisors(n: int, near: int) -> list[int]:
-    divisors = [d for d in range(1, n + 1) if n % d == 0]
-    return sorted(sorted(divisors, key=lambda d: abs(d - near))[:3])
 
 
 def resolve_device(name: str) -> torch.device:
@@ -299,9 +73,6 @@ def resolve_device(name: str) -> torch.device:
     return device
 
 
-def saved_settings(args) -> dict:
-    """What config.json and checkpoints hold: the fields that define the run."""
-    return {key: getattr(args, key) for key in run_fields(type(args))}
 
 
 # ==============================================================================================================
@@ -385,7 +156,7 @@ def load_checkpoint(path: Path, flag: str) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # torch raises many types for a damaged file: zip, pickle, EOF, runtime errors
-        raise UsageError(f"{flag} {path}: not a readable checkpoint ({envs.first_line(error)})") from None
+        raise UsageError(f"{flag} {path}: not a readable checkpoint ({tasks.first_line(error)})") from None
     if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
         raise UsageError(f"{flag} {path}: not a checkpoint written by ppo_clip.py (format {CHECKPOINT_FORMAT})")
     return state
@@ -393,11 +164,11 @@ def load_checkpoint(path: Path, flag: str) -> dict:
 
 def saved_config(state: dict, source: str) -> dict:
     """A checkpoint's settings, to make its run's envs from: a dict whose env id is one gymnasium has registered
-    (envs.saved_env_id), else UsageError naming `source`."""
+    (tasks.saved_env_id), else UsageError naming `source`."""
     config = state.get("config")
     if not isinstance(config, dict):
         raise UsageError(f"{source}: not a readable checkpoint (it has no settings)")
-    envs.saved_env_id(config.get("env_id"), source)
+    tasks.saved_env_id(config.get("env_id"), source)
     return config
 
 
@@ -410,7 +181,7 @@ def variant_suffix(settings: dict) -> str:
 
 def default_run_dir(env_id: str, schedule: str, seed: int, variant: str = "") -> Path:
     """runs/ENV__SCHEDULE__SEED, then the run's variant_suffix."""
-    return Path("runs") / f"{envs.gymnasium_id(env_id)}__{schedule}__{seed}{variant}"
+    return Path("runs") / f"{tasks.gymnasium_id(env_id)}__{schedule}__{seed}{variant}"
 
 
 def run_files(run_dir: Path) -> list[str]:
@@ -498,14 +269,14 @@ class Run:
     def __init__(self, args, run_dir: Path, checkpoint: dict | None = None, generator: torch.Generator | None = None):
         self.args, self.run_dir, self.checkpoint = args, run_dir, checkpoint
         self.generator = generator or torch.default_generator  # the run's torch random stream (a population's own)
-        self.sub_envs = None  # the checkpoint's envs, saved mid-episode, to continue them (envs.env_state)
+        self.sub_envs = None  # the checkpoint's envs, saved mid-episode, to continue them (env_state.env_state)
         saved = checkpoint.get("env_state") if checkpoint is not None else None
         try:
             if saved is not None and not (isinstance(saved, torch.Tensor) and saved.dtype == torch.uint8):
-                raise envs.EnvStateError("not a readable checkpoint (its env state is not bytes)")
+                raise env_state.EnvStateError("not a readable checkpoint (its env state is not bytes)")
             if saved is not None:
-                self.sub_envs = envs.load_env_state(saved.numpy().tobytes(), args, args.num_envs)
-        except envs.EnvStateError as error:
+                self.sub_envs = env_state.load_env_state(saved.numpy().tobytes(), args, args.num_envs)
+        except env_state.EnvStateError as error:
             raise UsageError(f"--resume: checkpoint {run_dir / 'checkpoint.pt'}: {error}") from None
 
     def start(self, vec_env, agent, optimizer, schedule, device, total_steps: int) -> Run:
@@ -604,7 +375,7 @@ class Run:
             "normalization": self.vec_env.state_dict() if self.args.normalize else None,
             "torch_rng": self.generator.get_state(), "next_obs": next_obs.cpu(),
             "cuda_rng": torch.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
-            "env_state": pack_bytes(envs.env_state(self.vec_env)),
+            "env_state": pack_bytes(env_state.env_state(self.vec_env)),
             "train_seconds": self.train_seconds + time.time() - self.start_time,
             "sessions": self.sessions,
         }
@@ -699,30 +470,54 @@ def write_evaluation(state: dict, run_dir: Path, options, args_class, make_agent
     return 0
 
 
+def evaluate_checkpoint(options: argparse.Namespace, args_class, make_agent, device: torch.device) -> int:
+    """--eval-only --checkpoint PATH: evaluate a checkpoint, writing nothing but its videos if asked."""
+    if options.checkpoint is None:
+        raise UsageError("--eval-only needs --checkpoint PATH")
+    state = load_checkpoint(options.checkpoint, "--checkpoint")
+    saved_config(state, f"--checkpoint {options.checkpoint}")
+    video_dir = options.checkpoint.parent / "videos" if options.capture_video else None
+    evaluate(state, args_class, make_agent, max(options.eval_episodes, 1), device, video_dir)
+    return 0
+
+
+def resumed_args(args_class, options: argparse.Namespace, run_dir: Path, checkpoint: dict):
+    """The settings a run resumes with: those saved in its checkpoint, which flags may repeat but not change (a
+    UsageError names each that differs), with the given flags of how to run."""
+    saved = saved_config(checkpoint, f"--resume: checkpoint {run_dir / 'checkpoint.pt'}")
+    config = checkpoint["config"] = {**LEGACY_SETTINGS, **saved}
+    given = configuration.given_settings(args_class, options)
+    if changed := [key for key, value in given.items() if value != config[key]]:
+        flags = ", ".join(f"{tasks.flag(key)} (saved: {config[key]})" for key in changed)
+        raise UsageError(f"--resume continues a run with its saved settings; these differ: {flags}")
+    if checkpoint["finished"]:
+        return None
+    try:
+        args = args_class(**config, **configuration.running_options(args_class, options))
+        # A run whose saved settings hold ε constant (zshape's or movavg's 0.1 at ε0 = 0.1, their default before it
+        # became FLOOR) is refused here, in one line, not by train()'s traceback.
+        schedules.make_clip_schedule(args)
+    except ValueError as error:
+        raise UsageError(f"--resume {run_dir}: the checkpoint's saved settings are invalid: {error}") from None
+    return args
+
+
 def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
     """python ppo_clip.py: parse and validate the flags, prepare (or resume) the run directory, train, evaluate.
 
     `train(args, run)` trains with the settings `args` (an `args_class`) and the Run `run`; it returns the final
     checkpoint. Exit codes: 0 done, 2 a bad input (one line on stderr, nothing written), 130 interrupted.
     """
-    parser = build_parser(args_class)
     try:
-        options = parser.parse_args(argv)
-        RunOptions(**running_options(args_class, options))  # the flags of how to run within their ranges
+        options = configuration.build_parser(args_class).parse_args(argv)
+        configuration.RunOptions(**configuration.running_options(args_class, options))  # how to run, in range
         if options.progress is None:
             options.progress = sys.stderr.isatty()
         if options.checkpoint is not None and not options.eval_only:
             raise UsageError("--checkpoint is read by --eval-only; to continue a run use --resume --run-dir DIR")
         device = resolve_device(options.device)
         if options.eval_only:
-            if options.checkpoint is None:
-                raise UsageError("--eval-only needs --checkpoint PATH")
-            state = load_checkpoint(options.checkpoint, "--checkpoint")
-            saved_config(state, f"--checkpoint {options.checkpoint}")
-            video_dir = options.checkpoint.parent / "videos" if options.capture_video else None
-            evaluate(state, args_class, make_agent, max(options.eval_episodes, 1), device, video_dir)
-            return 0
-
+            return evaluate_checkpoint(options, args_class, make_agent, device)
         checkpoint = None
         if options.resume:
             if options.overwrite:
@@ -732,36 +527,26 @@ def main(args_class, train, make_agent, argv: list[str] | None = None) -> int:
                                                          args_class.seed if options.seed is None else options.seed,
                                                          variant_suffix(vars(options)))
             checkpoint = load_checkpoint(run_dir / "checkpoint.pt", "--resume: checkpoint")
-            saved = saved_config(checkpoint, f"--resume: checkpoint {run_dir / 'checkpoint.pt'}")
-            config = checkpoint["config"] = {**LEGACY_SETTINGS, **saved}
-            changed = [key for key, value in given_settings(args_class, options).items() if value != config[key]]
-            if changed:
-                flags = ", ".join(f"{envs.flag(key)} (saved: {config[key]})" for key in changed)
-                raise UsageError(f"--resume continues a run with its saved settings; these differ: {flags}")
-            if checkpoint["finished"]:
+            args = resumed_args(args_class, options, run_dir, checkpoint)
+            if args is None:  # finished: evaluated if it was not, else nothing to do
                 if options.eval_episodes > 0 and not (run_dir / "eval.json").exists():
                     print(f"{run_dir}: the run is finished but was not evaluated; evaluating it")
                     return write_evaluation(checkpoint, run_dir, options, args_class, make_agent, device)
                 print(f"{run_dir}: the run is finished; nothing to resume")
                 return 0
-            try:
-                args = args_class(**config, **running_options(args_class, options))
-                # A run whose saved settings hold ε constant (zshape's or movavg's 0.1 at ε0 = 0.1, their default
-                # before it became FLOOR) is refused here, in one line, not by train()'s traceback.
-                schedules.make_clip_schedule(args)
-            except ValueError as error:
-                raise UsageError(f"--resume {run_dir}: the checkpoint's saved settings are invalid: {error}") from None
         else:
-            args = resolve_args(args_class, options)
+            args = configuration.resolve_args(args_class, options)
             run_dir = options.run_dir or default_run_dir(args.env_id, args.clip_schedule, args.seed,
                                                          variant_suffix(saved_settings(args)))
             prepare_run_dir(run_dir, options.overwrite)
             (run_dir / "config.json").write_text(config_json(args))
         run = Run(args, run_dir, checkpoint)  # a resumed run's envs, restored (and checked) before anything runs
-    except (UsageError, ValueError, envs.MissingPackage) as error:  # ValueError: a flag of how to run out of range
+    except (UsageError, ValueError, tasks.MissingPackage) as error:  # ValueError: a flag of how to run out of range
         print(f"ppo_clip.py: error: {error}", file=sys.stderr)
         return 2
 
+    print(f"{run_dir}: the settings that differ from Args' defaults (docs/method.md, \"Changing a setting\"):",
+          *configuration.settings_lines(args, None if options.resume else options), sep="\n")
     try:
         state = train(args, run)
     except KeyboardInterrupt:

@@ -22,15 +22,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import configuration  # noqa: E402
 import envs  # noqa: E402
 import ppo_clip  # noqa: E402
-import runs  # noqa: E402
 
 
 def steps_per_second(env_id: str, backend: str, num_envs: int, steps: int) -> float:
     """Env steps per second of `num_envs` envs of `env_id` on `backend`, over `steps` steps of each."""
-    args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(
-        ["--env-id", env_id, "--env-backend", backend, "--no-normalize"]))
+    args = configuration.resolve_flags(ppo_clip.Args, ["--env-id", env_id, "--env-backend", backend, "--no-normalize"])
     vec_env = envs.make_vec_env(args, num_envs)
     vec_env.reset(seed=0)
     vec_env.action_space.seed(0)
@@ -60,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'task':<16} {'envs':>5} {'gymnasium':>12} {'EnvPool':>12} {'ratio':>8}")
     rows = []
     for task in tasks:
-        task_envs = envs.task_settings(task).get("num_envs", ppo_clip.Args.num_envs)
+        task_envs = tasks.task_settings(task).get("num_envs", ppo_clip.Args.num_envs)
         for count in (1, 25 * task_envs):
             measured = {"gymnasium": [], "envpool": []}
             steps = max(20, args.steps // 25) if count > 1 else args.steps  # about as many env steps

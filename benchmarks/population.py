@@ -36,13 +36,13 @@ PIECES = ("env steps", "rollout inference", "loss and backward", "Adam", "the re
 def settings(task: str, iterations: int, backend: str = "gymnasium", named: str = "study") -> tuple[list[str], int]:
     """The flags of a run of `iterations` iterations of `task` at its `named` settings (--settings) on `backend`, and
     its steps; a task that is not one exits with the trainer's message."""
+    import configuration
     import ppo_clip
-    import runs
 
     flags = ["--env-id", task, "--env-backend", backend, "--settings", named]
     try:
-        args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(flags))
-    except (runs.UsageError, ImportError) as error:
+        args = configuration.resolve_flags(ppo_clip.Args, flags)
+    except (configuration.UsageError, ImportError) as error:
         raise SystemExit(f"population.py: error: {str(error).replace('--env-id', '--task')}") from None
     steps = iterations * args.num_envs * args.num_steps
     return [*flags, "--total-timesteps", str(steps), "--eval-episodes", "0", "--checkpoint-interval", "1e9"], steps
@@ -132,12 +132,11 @@ def single_env_seconds(task: str, steps: int, backend: str, named: str = "study"
     """Seconds a single run's vector env spends stepping `steps` steps with random actions (its env-step time)."""
     import numpy as np
 
+    import configuration
     import envs
     import ppo_clip
-    import runs
 
-    args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(
-        ["--env-id", task, "--env-backend", backend, "--settings", named]))
+    args = configuration.resolve_flags(ppo_clip.Args, ["--env-id", task, "--env-backend", backend, "--settings", named])
     vec_env = envs.base_vector_env(envs.make_vec_env(args, args.num_envs))  # as measure_population times it
     vec_env.reset(seed=0)
     vec_env.action_space.seed(0)

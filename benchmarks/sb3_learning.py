@@ -22,7 +22,7 @@ from throughput import config_for, sb3_model
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", required=True, help="a task of envs.STUDY_SETTINGS (its settings are used)")
+    parser.add_argument("--task", required=True, help="a task of tasks.STUDY_SETTINGS (its settings are used)")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--total-timesteps", type=int, help="default: the task's budget")
     parser.add_argument("--out", type=Path, required=True, help="where episodes.csv goes")
@@ -31,12 +31,12 @@ def main() -> int:
     import torch
     from stable_baselines3.common.callbacks import BaseCallback
 
-    import envs
+    import tasks
 
     torch.set_num_threads(1)
     config = config_for(args.task, 1)
     config.seed = args.seed
-    config.total_timesteps = args.total_timesteps or envs.task_settings(args.task)["total_timesteps"]
+    config.total_timesteps = args.total_timesteps or tasks.task_settings(args.task)["total_timesteps"]
     episodes = []
 
     class Episodes(BaseCallback):

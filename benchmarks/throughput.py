@@ -38,12 +38,12 @@ sys.path.insert(0, str(ROOT))
 def config_for(task: str, iterations: int):
     """The study's settings for `task` (ppo_clip.Args), for a run of `iterations` iterations. A task that is not one
     exits with the trainer's message."""
+    import configuration
     import ppo_clip
-    import runs
 
     try:
-        config = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(["--env-id", task]))
-    except runs.UsageError as error:
+        config = configuration.resolve_flags(ppo_clip.Args, ["--env-id", task])
+    except configuration.UsageError as error:
         raise SystemExit(f"{Path(sys.argv[0]).name}: error: {str(error).replace('--env-id', '--task')}") from None
     config.total_timesteps = iterations * config.num_envs * config.num_steps
     return config
@@ -100,9 +100,10 @@ def sb3_model(config, vector_env: str = "sync"):
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
     import envs
+    import tasks
 
     def make():
-        envs.register(config.env_id)
+        tasks.register(config.env_id)
         env = Monitor(gym.make(config.env_id))
         if config.time_feature:
             env = TimeFeatureWrapper(env)
@@ -183,13 +184,37 @@ def gym_spec_replaced(task: str) -> bool:
     import gymnasium as gym
 
     import envs
+    import tasks
 
-    envs.register(task)
+    tasks.register(task)
     return envs.env_spec(task).entry_point != gym.spec(task).entry_point
 
 
 def spread(values: list[float]) -> str:
     return f"{statistics.median(values):,.0f} ({min(values):,.0f}–{max(values):,.0f})"
+
+
+def summary(results: dict, kinds: tuple, args: argparse.Namespace) -> str:
+    """The measurements as main() prints them: steps/s of each, the ratios to SB3, the ceilings and the memory."""
+    steps = results["ours"][0]["steps"]
+    lines = [f"{args.task}: {args.iterations} iterations = {steps:,} env steps per measurement, {args.repeats} "
+             f"repeats, {args.vector_env} envs, 1 torch thread, {platform.processor() or platform.machine()}, "
+             f"Python {platform.python_version()}"]
+    for kind in kinds:
+        lines.append(f"  {kind:<13}{spread([r['sps'] for r in results[kind]])} steps/s")
+    for kind in kinds[:-1]:
+        ratios = [o["sps"] / s["sps"] for o, s in zip(results[kind], results["sb3"], strict=True)]
+        lines.append(f"  ratio {kind + '/SB3':<17}{statistics.median(ratios):.2f}× "
+                     f"({min(ratios):.2f}–{max(ratios):.2f})")
+    lines.append(f"  ceiling      {results['ceiling'][0]['sps']:,.0f} steps/s (env only, random actions)")
+    if "ceiling-gymnasium" in results:
+        lines.append(f"  ceiling      {results['ceiling-gymnasium'][0]['sps']:,.0f} steps/s with gymnasium's own env "
+                     "class (the one SB3 steps)")
+    for kind in kinds:
+        last = results[kind][-1]
+        lines.append(f"  memory {kind:>12}: peak RSS {last['peak_rss_mb']:.0f} MiB; RSS at the end of the first half "
+                     f"{last['rss_first_half_end_mb']:.0f} MiB, of the second {last['rss_second_half_end_mb']:.0f} MiB")
+    return "\n".join(lines)
 
 
 def main() -> int:
@@ -229,23 +254,7 @@ def main() -> int:
     for kind in ceilings:
         results[kind] = [run_worker(kind, args.task, args.iterations, args.vector_env)]
 
-    steps = results["ours"][0]["steps"]
-    print(f"{args.task}: {args.iterations} iterations = {steps:,} env steps per measurement, {args.repeats} repeats, "
-          f"{args.vector_env} envs, 1 torch thread, {platform.processor() or platform.machine()}, "
-          f"Python {platform.python_version()}")
-    for kind in kinds:
-        print(f"  {kind:<13}{spread([r['sps'] for r in results[kind]])} steps/s")
-    for kind in kinds[:-1]:
-        ratios = [o["sps"] / s["sps"] for o, s in zip(results[kind], results["sb3"], strict=True)]
-        print(f"  ratio {kind + '/SB3':<17}{statistics.median(ratios):.2f}× ({min(ratios):.2f}–{max(ratios):.2f})")
-    print(f"  ceiling      {results['ceiling'][0]['sps']:,.0f} steps/s (env only, random actions)")
-    if "ceiling-gymnasium" in results:
-        print(f"  ceiling      {results['ceiling-gymnasium'][0]['sps']:,.0f} steps/s with gymnasium's own env class "
-              "(the one SB3 steps)")
-    for kind in kinds:
-        last = results[kind][-1]
-        print(f"  memory {kind:>12}: peak RSS {last['peak_rss_mb']:.0f} MiB; RSS at the end of the first half "
-              f"{last['rss_first_half_end_mb']:.0f} MiB, of the second {last['rss_second_half_end_mb']:.0f} MiB")
+    print(summary(results, kinds, args))
     if args.json:
         from importlib import metadata
 

@@ -14,9 +14,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
-from envs import TASK_GROUPS  # noqa: E402
 from reporting.finished import BASELINE, FinishedRun, ordered_tasks  # noqa: E402
 from schedules import SCHEDULES, ClipSchedule, make_clip_schedule  # noqa: E402
+from tasks import TASK_GROUPS  # noqa: E402
 
 
 def save_figure(figure, path: Path) -> Path:

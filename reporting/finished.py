@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from envs import study_tasks
 from runs import ENVPOOL_SUFFIX, NO_BOOTSTRAP_SUFFIX, run_status, variant_suffix
+from tasks import study_tasks
 
 LAST_EPISODES = 100  # Metric II
 BASELINE = "constant"
@@ -201,5 +201,5 @@ def ordered(values, order) -> list:
 
 
 def ordered_tasks(env_ids) -> list[str]:
-    """Tasks in the order of envs.TASK_GROUPS (the study's, then those that extend it), then any others sorted."""
+    """Tasks in the order of tasks.TASK_GROUPS (the study's, then those that extend it), then any others sorted."""
     return ordered(env_ids, study_tasks(extensions=True))

@@ -8,12 +8,12 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from envs import TASK_GROUPS
 from reporting.figures import improvement_figure
 from reporting.finished import BASELINE, MIN_SEEDS
 from reporting.statistics import probability_of_improvement
 from reporting.tables import IMPROVEMENT_HEADER, Variant, improvement_rows, welch_against_baseline, write_markdown
 from schedules import SCHEDULES
+from tasks import TASK_GROUPS
 
 # The variant of each robot's ε_t study: its settings' suffix, as its calibration chose them (results/README.md).
 MUJOCO_STUDY = {"Hopper-v5": "__cleanrl", "Walker2d-v5": "", "HalfCheetah-v5": ""}

@@ -15,7 +15,6 @@ import gymnasium as gym
 import numpy as np
 from scipy import stats
 
-from envs import EXTENSIONS, TASK_GROUPS, MissingPackage, gymnasium_id, register, study_tasks
 from reporting.figures import improvement_figure
 from reporting.finished import (
     BASELINE,
@@ -47,6 +46,7 @@ from reporting.statistics import (
 )
 from runs import ENVPOOL_SUFFIX, NO_BOOTSTRAP_SUFFIX
 from schedules import FLOOR, SCHEDULES
+from tasks import EXTENSIONS, TASK_GROUPS, MissingPackage, gymnasium_id, register, study_tasks
 
 
 @dataclass

@@ -50,10 +50,10 @@ def events(run_dir) -> EventAccumulator:
 
 def resolve(*argv):
     """The run settings that `python ppo_clip.py ARGV` trains with, as saved in config.json."""
+    import configuration
     import ppo_clip
-    import runs
 
-    return runs.saved_settings(runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(argv)))
+    return configuration.saved_settings(configuration.resolve_flags(ppo_clip.Args, argv))
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ import pytest
 import torch
 from gymnasium.envs.registration import load_env_creator
 
+import env_state
 import envs
 import ppo_clip
 import runs
@@ -134,7 +135,7 @@ def test_a_wrong_env_state_is_the_damaged_checkpoint_error(kind, interrupted_run
 def test_eval_only_reads_no_env_state(interrupted_run, tmp_path, cli, monkeypatch):
     marker = tmp_path / "PWNED"
     run_dir = crafted(interrupted_run, tmp_path, pickle.dumps(payloads(marker)["os.system"]))
-    monkeypatch.setattr(envs, "load_env_state", lambda *args: pytest.fail("--eval-only read the env state"))
+    monkeypatch.setattr(env_state, "load_env_state", lambda *args: pytest.fail("--eval-only read the env state"))
     code, out, err = cli("--eval-only", "--checkpoint", run_dir / "checkpoint.pt", "--eval-episodes", 1)
     assert code == 0, err
     assert "evaluation of CartPole-v1" in out and not marker.exists()
@@ -159,7 +160,7 @@ def test_saved_envs_load_and_continue_exactly(env_id, settings):
     args, original = vector_env(env_id, **settings)
     for _ in range(7):
         original.step(original.action_space.sample())
-    restored = envs.make_vec_env(args, 2, sub_envs=envs.load_env_state(envs.env_state(original), args, 2))
+    restored = envs.make_vec_env(args, 2, sub_envs=env_state.load_env_state(env_state.env_state(original), args, 2))
     for _ in range(40):
         actions = original.action_space.sample()
         for left, right in zip(original.step(actions), restored.step(actions), strict=True):
@@ -171,19 +172,20 @@ def test_saved_envs_load_and_continue_exactly(env_id, settings):
 def test_a_mujoco_env_is_rebuilt_only_with_its_own_constructor_arguments():
     args, vec_env = vector_env("Hopper-v5")
     vec_env.envs[0].unwrapped._ezpickle_args = ("/etc/passwd", *vec_env.envs[0].unwrapped._ezpickle_args[1:])
-    with pytest.raises(envs.EnvStateError, match="refused: its env state builds HopperEnv with arguments other than"):
-        envs.load_env_state(envs.env_state(vec_env), args, 2)
+    with pytest.raises(env_state.EnvStateError,
+                       match="refused: its env state builds HopperEnv with arguments other than"):
+        env_state.load_env_state(env_state.env_state(vec_env), args, 2)
 
 
 def test_a_mujoco_env_class_cannot_be_built_outside_its_restore():
     # pickled as pickle pickles it, a MuJoCo env would be rebuilt by EzPickle.__setstate__ from the pickle's arguments
     args, vec_env = vector_env("Hopper-v5")
     state = pickle.dumps(vec_env.envs)
-    with pytest.raises(envs.EnvStateError, match="not a readable checkpoint"):
-        envs.load_env_state(state, args, 2)
+    with pytest.raises(env_state.EnvStateError, match="not a readable checkpoint"):
+        env_state.load_env_state(state, args, 2)
 
 
 def test_an_env_of_another_task_is_refused():
     args, vec_env = vector_env("Pendulum-v1")
-    with pytest.raises(envs.EnvStateError, match="refused: .* names gymnasium.envs.classic_control.pendulum"):
-        envs.load_env_state(envs.env_state(vec_env), ppo_clip.Args(env_id="CartPole-v1"), 2)
+    with pytest.raises(env_state.EnvStateError, match="refused: .* names gymnasium.envs.classic_control.pendulum"):
+        env_state.load_env_state(env_state.env_state(vec_env), ppo_clip.Args(env_id="CartPole-v1"), 2)

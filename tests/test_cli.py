@@ -10,10 +10,11 @@ import typing
 import pytest
 import torch
 
-import envs
+import configuration
 import ppo_clip
 import runs
 import schedules
+import tasks
 from conftest import TINY, events, python, read_episodes, resolve
 
 TAGS = [
@@ -79,10 +80,10 @@ def as_flag(name, value=None):
 
 def test_help_documents_every_setting_as_declared(monkeypatch):
     monkeypatch.setenv("COLUMNS", "1000")  # --help's lines unwrapped, as argparse wraps them at hyphens too
-    parser = runs.build_parser(ppo_clip.Args)
+    parser = configuration.build_parser(ppo_clip.Args)
     actions = {action.dest: action for action in parser._actions}
     unlisted, text = dict(actions), parser.format_help()
-    defaults, study_keys = ppo_clip.Args(), {key for task in envs.STUDY_SETTINGS.values() for key in task}
+    defaults, study_keys = ppo_clip.Args(), {key for task in tasks.STUDY_SETTINGS.values() for key in task}
     types = typing.get_type_hints(ppo_clip.Args)
     for field in dataclasses.fields(ppo_clip.Args):
         action, default, kind = unlisted.pop(field.name), getattr(defaults, field.name), types[field.name]
@@ -108,8 +109,8 @@ def test_help_documents_every_setting_as_declared(monkeypatch):
 
 def test_the_tasks_settings_are_of_their_fields_types():
     # The annotations are the runtime types: a task's net_arch is a list, as config.json gives it back.
-    types = runs.field_types(ppo_clip.Args)
-    for env_id, settings in envs.STUDY_SETTINGS.items():
+    types = configuration.field_types(ppo_clip.Args)
+    for env_id, settings in tasks.STUDY_SETTINGS.items():
         for key, value in settings.items():
             kind = types[key]
             if typing.get_origin(kind) is typing.Literal:
@@ -118,20 +119,20 @@ def test_the_tasks_settings_are_of_their_fields_types():
                 assert type(value) is list and all(type(size) is int for size in value), (env_id, key)
             else:
                 assert type(value) is kind, (env_id, key)
-        assert json.loads(json.dumps(runs.saved_settings(ppo_clip.Args(**settings)))) == {
-            **runs.saved_settings(ppo_clip.Args()), **settings}, env_id
+        assert json.loads(json.dumps(configuration.saved_settings(ppo_clip.Args(**settings)))) == {
+            **configuration.saved_settings(ppo_clip.Args()), **settings}, env_id
 
 
 def test_help_lists_every_task_with_its_settings():
-    epilog = runs.build_parser(ppo_clip.Args).epilog
+    epilog = configuration.build_parser(ppo_clip.Args).epilog
     defaults = dataclasses.asdict(ppo_clip.Args())
-    for env_id in envs.study_tasks(extensions=True):
-        settings = {**defaults, **envs.STUDY_SETTINGS[env_id]}
+    for env_id in tasks.study_tasks(extensions=True):
+        settings = {**defaults, **tasks.STUDY_SETTINGS[env_id]}
         [row] = [line.split() for line in epilog.splitlines() if line.startswith(f"    {env_id} ")]
         assert row == [env_id, *(f"{settings[key]:g}" if isinstance(settings[key], (int, float)) else settings[key]
-                                 for key in envs.TABLE_COLUMNS)]
-        others = [as_flag(key, value) for key, value in envs.STUDY_SETTINGS[env_id].items()
-                  if key not in envs.TABLE_COLUMNS and value != defaults[key]]
+                                 for key in tasks.TABLE_COLUMNS)]
+        others = [as_flag(key, value) for key, value in tasks.STUDY_SETTINGS[env_id].items()
+                  if key not in tasks.TABLE_COLUMNS and value != defaults[key]]
         entry = re.search(rf"^  {re.escape(env_id)}:(.*(?:\n     .*)*)", epilog, re.MULTILINE)
         assert (" ".join(entry[1].split()) if entry else "") == " ".join(others), env_id
     assert "Hopper-v5: --normalize --ent-coef 0.00229519 --vf-coef 0.835671 --max-grad-norm 0.7" in epilog
@@ -148,7 +149,7 @@ def test_run_directory_contents(tiny_run):
     assert sorted(p.name for p in tiny_run.iterdir() if not p.name.startswith("events")) == [
         "checkpoint.pt", "config.json", "episodes.csv", "eval.json", "summary.json", "updates.csv"]
     config = json.loads((tiny_run / "config.json").read_text())
-    for key in runs.run_fields(ppo_clip.Args):
+    for key in configuration.run_fields(ppo_clip.Args):
         assert key in config
     assert config["versions"]["torch"] == torch.__version__
     assert config["versions"]["gymnasium"] == "1.4.0"
@@ -309,7 +310,7 @@ def test_eval_only_on_a_checkpoint(tiny_run, cli):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_id", [env for env in envs.study_tasks() if env not in ("CartPole-v1", "CarRacing-v3")])
+@pytest.mark.parametrize("env_id", [env for env in tasks.study_tasks() if env not in ("CartPole-v1", "CarRacing-v3")])
 def test_each_task_trains_and_evaluates(env_id, tmp_path, cli):
     run_dir = tmp_path / "run"
     code, out, err = cli("--env-id", env_id, "--num-envs", "2", "--num-steps", "64", "--minibatch-size", "64",
@@ -350,3 +351,36 @@ def test_compile_flag_trains_through_the_compiled_loss(tmp_path):
     assert len(events(tmp_path / "c").Scalars("losses/policy_loss")) >= 2
     assert torch.load(tmp_path / "c" / "checkpoint.pt", weights_only=True)["finished"]
     assert json.loads((tmp_path / "c" / "summary.json").read_text())["sessions"][0]["compile"] is True
+
+
+def test_a_run_first_prints_each_setting_that_differs_from_args_and_where_it_came_from(cli, tmp_path):
+    """One order, Args < the task's settings < the command line, and a run says which one gave each setting."""
+    run_dir = tmp_path / "run"
+    code, out, err = cli(*TINY, "--clip-schedule", "linear", "--gamma", "0.9", "--run-dir", run_dir)
+    assert code == 0, err
+    lines = out.splitlines()
+    assert lines[0] == (f"{run_dir}: the settings that differ from Args' defaults (docs/method.md, "
+                        "\"Changing a setting\"):")
+    listed = lines[1:lines.index(next(line for line in lines[1:] if not line.startswith("  ")))]
+    assert "  learning_rate 0.001 (CartPole-v1's study setting; --learning-rate overrides)" in listed
+    assert "  gamma 0.9 (--gamma)" in listed  # the command line over the study's 0.98
+    assert "  clip_end 0.0 (linear's default; --clip-end overrides)" in listed
+    assert "  total_timesteps 1024 (--total-timesteps)" in listed
+    saved = json.loads((run_dir / "config.json").read_text())
+    defaults = dataclasses.asdict(ppo_clip.Args())
+    differing = {key for key in configuration.run_fields(ppo_clip.Args) if saved[key] != defaults[key]}
+    assert {line.split()[0] for line in listed} == differing  # each that differs, and no other (num_envs 8 is Args')
+
+    code, out, err = cli("--resume", "--run-dir", run_dir, "--eval-episodes", "0")
+    assert code == 0 and "nothing to resume" in out
+
+
+def test_named_settings_are_the_source_of_what_they_set():
+    args = configuration.resolve_flags(ppo_clip.Args, ["--env-id", "Hopper-v5", "--settings", "cleanrl",
+                                                       "--learning-rate", "1e-4"])
+    sources = configuration.setting_sources(args, configuration.build_parser(ppo_clip.Args).parse_args(
+        ["--env-id", "Hopper-v5", "--settings", "cleanrl", "--learning-rate", "1e-4"]))
+    assert sources["learning_rate"] == (1e-4, "--learning-rate")
+    assert sources["settings"] == ("cleanrl", "--settings")
+    assert sources["num_envs"][1] == "--settings cleanrl; --num-envs overrides"
+    assert configuration.setting_sources(args)["learning_rate"] == (1e-4, "saved with the run")

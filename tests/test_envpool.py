@@ -12,6 +12,7 @@ import torch
 import envs
 import ppo_clip
 import runs
+import tasks
 from conftest import checkpoint_step, finish, start, wait_until
 
 envpool = pytest.importorskip("envpool")
@@ -22,7 +23,7 @@ envpool = pytest.importorskip("envpool")
 def test_envpool_steps_as_gymnasium_from_the_same_state(env_id, steps):
     # checked until the episode ends (or for 20 steps on HalfCheetah, whose chaotic dynamics amplify rounding)
     pool = envpool.make_gymnasium(env_id, num_envs=1, seed=3)
-    envs.register(env_id)  # MuJoCo set up as a run sets it up (no MUJOCO_LOG.TXT in the working directory)
+    tasks.register(env_id)  # MuJoCo set up as a run sets it up (no MUJOCO_LOG.TXT in the working directory)
     env = gym.make(env_id)
     obs, _ = pool.reset()
     env.reset(seed=3)
@@ -67,13 +68,13 @@ def test_envpool_pendulum_moves_by_the_speed_before_its_clip():
     ("CartPole-v1", [2.5, 0.0, 0.0, 0.0], [2.3, 0.0, 0.2, 0.0]),  # off the track; within it, the pole under 12°
     ("Hopper-v5", [0.6] + [0.0] * 10, [1.25] + [0.0] * 10)])  # fallen below 0.7; standing
 def test_an_episodes_own_end_is_read_from_gymnasiums_rule(env_id, ended, going_on):
-    envs.register(env_id)
+    tasks.register(env_id)
     env = gym.make(env_id).unwrapped
     assert envs.ends_by_rule(env, np.array(ended)) and not envs.ends_by_rule(env, np.array(going_on))
 
 
 def test_halfcheetah_has_no_end_of_its_own():
-    envs.register("HalfCheetah-v5")
+    tasks.register("HalfCheetah-v5")
     assert not envs.ends_by_rule(gym.make("HalfCheetah-v5").unwrapped, np.zeros(17))
 
 

@@ -14,11 +14,13 @@ import time
 import pytest
 import torch
 
+import configuration
 import envs
 import grid
 import ppo_clip
 import runs
 import schedules
+import tasks
 from conftest import ROOT, finish, wait_until
 
 
@@ -80,12 +82,12 @@ def test_directories_in_the_way_stop_the_grid_before_it_starts(tmp_path, capsys)
     assert printed == "" and messages.splitlines() == [
         f"run_all.sh: error: {damaged}: its checkpoint is unreadable; move the directory away to start the run over",
         f"run_all.sh: error: {other_budget}: holds a run of 100000 timesteps, this grid asks for "
-        f"{envs.STUDY_SETTINGS['Pendulum-v1']['total_timesteps']}; use another --out"]
+        f"{tasks.STUDY_SETTINGS['Pendulum-v1']['total_timesteps']}; use another --out"]
 
 
 @pytest.mark.parametrize("argv, message", [
     (["--envs", "CartPole-v1,Pong-v5"], "--envs: unknown task 'Pong-v5'; allowed: " + ", ".join(
-        envs.study_tasks(extensions=True))),
+        tasks.study_tasks(extensions=True))),
     (["--schedules", "cosine"], "--schedules: unknown strategy 'cosine'; allowed: " + ", ".join(schedules.SCHEDULES)),
     (["--seeds", "1,two"], "--seeds: 'two' is not a non-negative integer"),
     (["--jobs", "0"], "--jobs: '0' is not a positive integer"),
@@ -118,7 +120,7 @@ def test_bad_options(argv, message):
 def test_a_task_whose_settings_hold_a_strategy_constant_stops_the_grid_before_it_starts(strategy, key, value, tmp_path,
                                                                                         monkeypatch, capsys):
     # Walker2d-v5's ε0 is 0.1: zshape's and movavg's old default of 0.1, as a task's setting, would hold them there.
-    monkeypatch.setitem(envs.STUDY_SETTINGS["Walker2d-v5"], key, value)
+    monkeypatch.setitem(tasks.STUDY_SETTINGS["Walker2d-v5"], key, value)
     out = tmp_path / "grid"
     argv = ["run", "--out", str(out), "--envs", "CartPole-v1,Walker2d-v5", "--schedules", f"constant,{strategy}"]
     assert grid.main([*argv, "--dry-run"]) == 2  # checked with the options, before any run directory is looked at
@@ -126,13 +128,13 @@ def test_a_task_whose_settings_hold_a_strategy_constant_stops_the_grid_before_it
     assert printed == "" and not out.exists() and len(message.splitlines()) == 1
     assert message.startswith(f"run_all.sh: error: --envs Walker2d-v5 with --schedules {strategy}: ppo_clip.py would "
                               f"refuse its runs, with the task's settings: --clip-schedule {strategy} with "
-                              f"{envs.flag(key)} {value:g} ")
+                              f"{tasks.flag(key)} {value:g} ")
     assert "would be constant" in message
 
 
 def test_every_task_and_strategy_of_the_grid_is_a_run_that_ppo_clip_makes(tmp_path):
     # The MuJoCo tasks at ε0 = 0.1 included: zshape's and movavg's floors default to min(0.1, ε0/2).
-    every_task = envs.study_tasks(extensions=True)
+    every_task = tasks.study_tasks(extensions=True)
     made = grid.grid_runs(checked(tmp_path, "--envs", ",".join(every_task), "--seeds", "1"))
     assert len(made) == len(every_task) * len(schedules.SCHEDULES)
 
@@ -313,7 +315,7 @@ def test_named_settings_and_the_env_backend_are_variants_of_the_grid(tmp_path):
                                   "--settings", "cleanrl", "--env-backend", "envpool"))
     assert [run.run_dir.name for run in made] == [f"Hopper-v5__constant__1{runs.ENVPOOL_SUFFIX}__cleanrl"]
     assert made[0].command[-4:] == ["--env-backend", "envpool", "--settings", "cleanrl"]
-    assert made[0].budget == envs.NAMED_SETTINGS["cleanrl"]["Hopper-v5"]["total_timesteps"]
+    assert made[0].budget == tasks.NAMED_SETTINGS["cleanrl"]["Hopper-v5"]["total_timesteps"]
     with pytest.raises(grid.UsageError, match="--settings cleanrl has settings for Hopper-v5"):
         checked(tmp_path, "--envs", "CartPole-v1", "--settings", "cleanrl")
 
@@ -349,7 +351,7 @@ def test_slurm_warns_each_run_in_time_to_finish_an_iteration_and_write_its_check
     longest = max(iterations, key=iterations.get)
     assert longest == "CarRacing-v3" and iterations[longest] > 30
 
-    args = runs.resolve_args(ppo_clip.Args, runs.build_parser(ppo_clip.Args).parse_args(["--env-id", longest]))
+    args = configuration.resolve_flags(ppo_clip.Args, ["--env-id", longest])
     vec_env = envs.make_vec_env(args, 1, "sync")
     agent = ppo_clip.make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, "cpu")
     vec_env.close()

@@ -11,10 +11,11 @@ import imageio_ffmpeg
 import pytest
 import torch
 
-import envs
+import configuration
 import ppo_clip
 import runs
 import schedules
+import tasks
 from conftest import ROOT, assert_same_run, checkpoint_step, finish, read_episodes, resolve, start, wait_until
 
 MUJOCO = ["Hopper-v5", "Walker2d-v5", "HalfCheetah-v5"]
@@ -41,10 +42,10 @@ def test_each_task_resolves_to_the_zoo_settings(env_id):
 
 
 def test_the_group_extends_the_study_without_joining_its_grid():
-    assert envs.TASK_GROUPS["mujoco"] == tuple(MUJOCO)
-    assert len(envs.study_tasks()) == 9 and not set(MUJOCO) & set(envs.study_tasks())
-    assert envs.study_tasks(extensions=True) == envs.study_tasks() + MUJOCO
-    epilog = runs.build_parser(ppo_clip.Args).epilog
+    assert tasks.TASK_GROUPS["mujoco"] == tuple(MUJOCO)
+    assert len(tasks.study_tasks()) == 9 and not set(MUJOCO) & set(tasks.study_tasks())
+    assert tasks.study_tasks(extensions=True) == tasks.study_tasks() + MUJOCO
+    epilog = configuration.build_parser(ppo_clip.Args).epilog
     assert "  mujoco (extends the study" in epilog
     [hopper] = [line.split() for line in epilog.splitlines() if line.startswith("    Hopper-v5 ")]
     assert hopper == ["Hopper-v5", "1e+06", "1", "512", "32", "5", "0.999", "0.99", "9.80828e-05", "constant", "0.2"]
@@ -148,5 +149,5 @@ def test_cleanrl_settings_are_a_variant_of_their_own(env_id, tmp_path, cli):
     code, _, err = cli("--env-id", "CartPole-v1", "--settings", "cleanrl", "--run-dir", tmp_path / "run")
     assert code == 2 and "--settings cleanrl has settings for Hopper-v5, Walker2d-v5, HalfCheetah-v5, not " \
                           "CartPole-v1" in err and not (tmp_path / "run").exists()
-    assert "--settings cleanrl, for Hopper-v5, Walker2d-v5, HalfCheetah-v5" in envs.settings_help(
-        runs.saved_settings(ppo_clip.Args()))  # what --help prints after the flags
+    assert "--settings cleanrl, for Hopper-v5, Walker2d-v5, HalfCheetah-v5" in tasks.settings_help(
+        configuration.saved_settings(ppo_clip.Args()))  # what --help prints after the flags

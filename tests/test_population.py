@@ -11,6 +11,7 @@ import pytest
 import torch
 import torch.nn as nn
 
+import configuration
 import population
 import ppo_clip
 import runs
@@ -24,9 +25,9 @@ def train(*args):
 
 
 def member_args(env_id, seed, clip_schedule="constant", **settings):
-    options = runs.build_parser(ppo_clip.Args).parse_args(["--env-id", env_id, "--seed", str(seed),
+    options = configuration.build_parser(ppo_clip.Args).parse_args(["--env-id", env_id, "--seed", str(seed),
                                                            "--clip-schedule", clip_schedule])
-    args = runs.resolve_args(ppo_clip.Args, options)
+    args = configuration.resolve_args(ppo_clip.Args, options)
     for key, value in settings.items():
         setattr(args, key, value)
     return args
@@ -175,7 +176,8 @@ def test_bad_input_is_one_line_and_writes_nothing(flags, message, tmp_path, caps
 
 def test_members_that_differ_in_other_settings_are_refused():
     settings = [member_args("CartPole-v1", 1), member_args("CartPole-v1", 2, learning_rate=1e-4)]
-    with pytest.raises(runs.UsageError, match="differ only in seed and strategy; these differ: --learning-rate"):
+    with pytest.raises(configuration.UsageError,
+                       match="differ only in seed and strategy; these differ: --learning-rate"):
         population.check_members(settings)
     population.check_members([member_args("CartPole-v1", 1), member_args("CartPole-v1", 2, "zshape")])
 

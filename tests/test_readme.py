@@ -8,10 +8,10 @@ from pathlib import Path
 
 import pytest
 
-import envs
 import ppo_clip
 import report
 import schedules
+import tasks
 from conftest import ROOT, TINY, make_run, resolve
 
 
@@ -26,7 +26,7 @@ def example(name: str) -> str:
 def registries():
     """The registries that the examples add to, restored in place afterwards (Args' --clip-schedule choices and
     the modules that imported them hold the same objects)."""
-    saved = [(registry, dict(registry)) for registry in (schedules.SCHEDULES, envs.STUDY_SETTINGS, envs.TASK_GROUPS)]
+    saved = [(registry, dict(registry)) for registry in (schedules.SCHEDULES, tasks.STUDY_SETTINGS, tasks.TASK_GROUPS)]
     yield
     for registry, content in saved:
         registry.clear()
@@ -66,7 +66,7 @@ def test_a_new_task(registries, tmp_path, cli):
     config = resolve("--env-id", "LunarLander-v3")
     assert config["num_envs"] == 16 and config["gamma"] == 0.999 and config["ent_coef"] == 0.01
     assert config["learning_rate"] == ppo_clip.Args.learning_rate  # what the row leaves out keeps the default
-    assert "LunarLander-v3" in envs.study_tasks()
+    assert "LunarLander-v3" in tasks.study_tasks()
     code, _, err = cli("--env-id", "LunarLander-v3", "--num-envs", "2", "--num-steps", "64", "--total-timesteps",
                        "128", "--eval-episodes", "0", "--run-dir", tmp_path / "run")
     assert code == 0, err
@@ -183,8 +183,8 @@ def test_readme_marker_without_its_table_is_an_error(tmp_path):
 
 
 def test_the_docs_table_of_the_tasks_settings_is_the_registrys():
-    # docs/method.md shows envs.STUDY_SETTINGS as ppo_clip.py --help prints them (tests/test_cli.py keeps the
+    # docs/method.md shows tasks.STUDY_SETTINGS as ppo_clip.py --help prints them (tests/test_cli.py keeps the
     # article's values apart, on purpose)
     text = (ROOT / "docs" / "method.md").read_text()
-    block = text.split("<!-- envs.settings_help:", 1)[1].split("```text\n", 1)[1].split("\n```", 1)[0]
-    assert block == envs.settings_help(dataclasses.asdict(ppo_clip.Args())), "paste envs.settings_help's text"
+    block = text.split("<!-- tasks.settings_help:", 1)[1].split("```text\n", 1)[1].split("\n```", 1)[0]
+    assert block == tasks.settings_help(dataclasses.asdict(ppo_clip.Args())), "paste tasks.settings_help's text"

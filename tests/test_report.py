@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-import envs
 import report
+import tasks
 from conftest import ROOT, make_run
 from reporting import figures as drawing
 from reporting import finished, published, statistics, tables
@@ -365,10 +365,10 @@ def test_movavg_clip_ranges_in_the_schedule_figure(tmp_path):
 
 def test_the_schedule_figure_draws_each_mujoco_task_at_its_own_clip_init(tmp_path, monkeypatch):
     # Walker2d-v5 and HalfCheetah-v5 start at ε0 = 0.1, a panel of their own, where zshape falls to its floor of 0.05.
-    for env_id in envs.TASK_GROUPS["mujoco"]:
+    for env_id in tasks.TASK_GROUPS["mujoco"]:
         for schedule in SCHEDULES:
             make_run(tmp_path, env_id, schedule, 1, [1.0] * 5, summary=True,
-                     config={"clip_init": envs.STUDY_SETTINGS[env_id]["clip_init"]})
+                     config={"clip_init": tasks.STUDY_SETTINGS[env_id]["clip_init"]})
     drawn = {}
     monkeypatch.setattr(drawing, "save_figure", lambda figure, path: drawn.setdefault(path.name, figure))
     drawing.schedule_figure(tmp_path / "schedules.png", finished.load_runs(tmp_path)[0], "MuJoCo")

@@ -11,13 +11,13 @@ import time
 import pytest
 import torch
 
-import envs
 import schedules
+import tasks
 from conftest import ROOT, checkpoint_step, episode_rows, finish, wait_until
 
 pytestmark = pytest.mark.slow  # trains, starts processes or runs the grid
 
-ENVS, SCHEDULES = envs.study_tasks(), list(schedules.SCHEDULES)  # the one list of each
+ENVS, SCHEDULES = tasks.study_tasks(), list(schedules.SCHEDULES)  # the one list of each
 
 
 def run_all(*args, timeout=600):

@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-import envs
-import runs
+import configuration
 import schedules
+import tasks
 from conftest import TINY, resolve
 from ppo_clip import Args
 
@@ -139,7 +139,7 @@ class CosineClip(schedules.DecayingClip):
 
 def test_a_registered_strategy_is_offered_built_and_trained(monkeypatch, tmp_path, cli):
     monkeypatch.setitem(SCHEDULES, "cosine", CosineClip)
-    parser = runs.build_parser(Args)
+    parser = configuration.build_parser(Args)
     [clip_schedule] = [action for action in parser._actions if action.dest == "clip_schedule"]
     assert "cosine" in clip_schedule.choices
     [clip_end] = [action for action in parser._actions if action.dest == "clip_end"]
@@ -221,8 +221,8 @@ def read_before(name: str, clip_init: float) -> dict:
             "zshape": {"clip_end": 0.1}, "movavg": {"lower": 0.1, "upper": clip_init, "window": [clip_init] * 5}}[name]
 
 
-@pytest.mark.parametrize("env_id", [env_id for env_id in envs.study_tasks(extensions=True)
-                                    if envs.task_settings(env_id).get("clip_init", Args.clip_init) >= 0.2])
+@pytest.mark.parametrize("env_id", [env_id for env_id in tasks.study_tasks(extensions=True)
+                                    if tasks.task_settings(env_id).get("clip_init", Args.clip_init) >= 0.2])
 def test_the_study_tasks_keep_each_strategy_as_it_was(env_id):
     # The nine tasks and Hopper-v5 (ε0 0.2 or 0.4): each run of theirs trains as it did before.
     for name in ("constant", "linear", "exponential", "zshape", "movavg"):

@@ -7,6 +7,7 @@ import torch
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 import envs
+import tasks
 from envs import RunningMeanStd, TimeFeature, VecNormalize
 from ppo_clip import Args
 
@@ -129,7 +130,7 @@ def test_time_feature_is_one_minus_k_over_K():
 
 
 def test_time_feature_on_pybullet_hopper():
-    envs.resolve_env_id("HopperBulletEnv-v0")
+    tasks.resolve_env_id("HopperBulletEnv-v0")
     env = envs.make_env("HopperBulletEnv-v0", time_feature=True)()
     obs, _ = env.reset(seed=0)
     assert obs.shape == (16,) and obs[-1] == 1.0
