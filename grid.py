@@ -374,14 +374,14 @@ def pack(grid: Grid, pending: list[PlannedRun], found: dict[Path, str]) -> list[
     step (else, as every other interrupted run, its members resume alone)."""
     if grid.runs_per_process == 1:
         return [Task([run.run_dir], run.command) for run in pending]
-    by_dir, tasks, packed = {run.run_dir: run for run in pending}, [], set()
+    by_dir, made, packed = {run.run_dir: run for run in pending}, [], set()
     saved = {run.run_dir: saved_population(run.run_dir) for run in pending if found[run.run_dir] == "interrupted"}
     for run_dir, (names, _) in saved.items():
         members = [grid.out / name for name in names]
         if members and run_dir not in packed and all(member in saved for member in members) and len(
                 {saved[member][1] for member in members}) == 1:
             run = by_dir[run_dir]
-            tasks.append(Task(members, population_command(grid, run.env_id, [by_dir[m].member for m in members],
+            made.append(Task(members, population_command(grid, run.env_id, [by_dir[m].member for m in members],
                                                           run.budget)))
             packed.update(members)
     fresh = {}
@@ -390,16 +390,16 @@ def pack(grid: Grid, pending: list[PlannedRun], found: dict[Path, str]) -> list[
             continue
         if found[run.run_dir] not in ("absent", "started") or tasks.task_settings(run.env_id,
                                                                                    grid.settings).get("pixels"):
-            tasks.append(Task([run.run_dir], run.command))
+            made.append(Task([run.run_dir], run.command))
         else:
             fresh.setdefault(run.env_id, []).append(run)
     for env_id, env_runs in fresh.items():
         count = -(-len(env_runs) // grid.runs_per_process)  # populations of even sizes, none above N
         for chunk in (env_runs[len(env_runs) * k // count:len(env_runs) * (k + 1) // count] for k in range(count)):
-            tasks.append(Task([run.run_dir for run in chunk], population_command(
+            made.append(Task([run.run_dir for run in chunk], population_command(
                 grid, env_id, [run.member for run in chunk], chunk[0].budget)) if len(chunk) > 1 else
                 Task([chunk[0].run_dir], chunk[0].command))
-    return tasks
+    return made
 
 
 def write_task_list(out: Path, tasks: list[Task]) -> Path:

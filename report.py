@@ -6,7 +6,8 @@
         --readme results/README.md                            # results/report/ and the tables of results/README.md
 
 --readme also fills in the page's figures: <!--fig:TABLE|ROW|COLUMN-->VALUE<!--/fig--> becomes the cell of TABLE.md in
-COLUMN, in the row whose first cells are ROW's comma-separated values, so that a number of the prose is the table's.
+COLUMN, in the row whose first cells are ROW's comma-separated values, so that a number of the prose is the table's;
+and its judgements, <!--word:KIND|TABLE|ROWS-->WORDS<!--/word-->, the words reporting/words.py computes from the rows.
 
 Reads every run directory under RUNS_DIR (config.json, episodes.csv, updates.csv, summary.json or checkpoint.pt)
 and writes, for each variant of the runs (the way they were made: bootstrapped on gymnasium's envs, the default;
@@ -75,6 +76,7 @@ import re
 import sys
 from pathlib import Path
 
+from reporting import words
 from reporting.figures import learning_curves, objective_figure, schedule_figure
 from reporting.finished import (
     FinishedRun,
@@ -107,7 +109,7 @@ def update_readme(readme: Path, out: Path) -> int:
         return f"<!-- {match.group(1)} -->\n{path.read_text().strip()}\n\n"
 
     text, count = README_TABLE.subn(table, readme.read_text())
-    readme.write_text(fill_figures(text, out, f"--readme {readme}"))
+    readme.write_text(fill_words(fill_figures(text, out, f"--readme {readme}"), out, f"--readme {readme}"))
     return count
 
 
@@ -117,21 +119,28 @@ def update_readme(readme: Path, out: Path) -> int:
 FIGURE = re.compile(r"<!--fig:(?P<table>[\w.-]+)\|(?P<row>[^|>]*)\|(?P<column>[^>]*?)-->(?P<value>.*?)<!--/fig-->")
 
 
-def table_cell(out: Path, table: str, row: str, column: str) -> str:
-    """The cell of out/TABLE.md in `column`, in the row whose first cells are `row`'s comma-separated values;
-    ReportError if the table, the column or exactly one such row is not there."""
+def table_row(out: Path, table: str, row: str) -> dict[str, str]:
+    """The cells, by column, of the row of out/TABLE.md whose first cells are `row`'s comma-separated values;
+    ReportError if the table or exactly one such row is not there."""
     path = out / f"{table}.md"
     if not path.exists():
-        raise ReportError(f"{table}|{row}|{column}: {table}.md is not among the tables written to {out}")
+        raise ReportError(f"{table}|{row}: {table}.md is not among the tables written to {out}")
     lines = [line for line in path.read_text().splitlines() if line.startswith("|")]
     header, *rows = ([cell.strip() for cell in line.strip("|").split(" | ")] for line in lines[:1] + lines[2:])
-    if column not in header:
-        raise ReportError(f"{table}|{row}|{column}: {table}.md has no column {column!r}")
     keys = row.split(",") if row else []
     matches = [cells for cells in rows if cells[:len(keys)] == keys]
     if len(matches) != 1:
-        raise ReportError(f"{table}|{row}|{column}: {len(matches)} rows of {table}.md begin with {keys}")
-    return matches[0][header.index(column)]
+        raise ReportError(f"{table}|{row}: {len(matches)} rows of {table}.md begin with {keys}")
+    return dict(zip(header, matches[0], strict=True))
+
+
+def table_cell(out: Path, table: str, row: str, column: str) -> str:
+    """The cell of out/TABLE.md in `column`, in the row whose first cells are `row`'s comma-separated values;
+    ReportError if the table, the column or exactly one such row is not there."""
+    cells = table_row(out, table, row)
+    if column not in cells:
+        raise ReportError(f"{table}|{row}|{column}: {table}.md has no column {column!r}")
+    return cells[column]
 
 
 def fill_figures(text: str, out: Path, where: str) -> str:
@@ -144,6 +153,20 @@ def fill_figures(text: str, out: Path, where: str) -> str:
         return f"<!--fig:{match['table']}|{match['row']}|{match['column']}-->{value}<!--/fig-->"
 
     return FIGURE.sub(figure, text)
+
+
+def fill_words(text: str, out: Path, where: str) -> str:
+    """`text` with every judgement's words replaced by what reporting/words.py says of its table's rows."""
+    def judged(match):
+        keys = dict(zip(("kind", "table", "rows"), (match["kind"], match["table"], match["rows"]), strict=True))
+        try:
+            rows = [table_row(out, match["table"], row) for row in match["rows"].split(";")]
+            value = words.judgement(match["kind"], rows)
+        except (ReportError, ValueError) as error:
+            raise ReportError(f"{where}: word:{'|'.join(keys.values())}: {error}") from None
+        return f"<!--word:{match['kind']}|{match['table']}|{match['rows']}-->{value}<!--/word-->"
+
+    return words.WORD.sub(judged, text)
 
 
 def build_parser() -> argparse.ArgumentParser:

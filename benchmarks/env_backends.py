@@ -25,6 +25,7 @@ sys.path.insert(0, str(ROOT))
 import configuration  # noqa: E402
 import envs  # noqa: E402
 import ppo_clip  # noqa: E402
+import tasks  # noqa: E402
 
 
 def steps_per_second(env_id: str, backend: str, num_envs: int, steps: int) -> float:
@@ -50,15 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--json", type=Path, help="also write the measurements here")
     args = parser.parse_args(argv)
-    tasks = args.tasks.split(",")
-    if unknown := [task for task in tasks if task not in envs.ENVPOOL_TASKS]:
+    chosen = args.tasks.split(",")
+    if unknown := [task for task in chosen if task not in envs.ENVPOOL_TASKS]:
         parser.error(f"--tasks: {unknown[0]!r} is not one EnvPool runs here; choose from "
                      f"{', '.join(envs.ENVPOOL_TASKS)}")
     if args.steps < 1 or args.repeats < 1:
         parser.error("--steps and --repeats must be at least 1")
     print(f"{'task':<16} {'envs':>5} {'gymnasium':>12} {'EnvPool':>12} {'ratio':>8}")
     rows = []
-    for task in tasks:
+    for task in chosen:
         task_envs = tasks.task_settings(task).get("num_envs", ppo_clip.Args.num_envs)
         for count in (1, 25 * task_envs):
             measured = {"gymnasium": [], "envpool": []}

@@ -13,6 +13,7 @@ import report
 import schedules
 import tasks
 from conftest import ROOT, TINY, make_run, resolve
+from reporting import words
 
 
 def example(name: str) -> str:
@@ -92,14 +93,14 @@ def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_
     for name in tables:
         (tmp_path / "out" / Path(name).name).write_text(f"### {Path(name).stem}\n\n| x |\n|---|\n| 1 |\n")
     copy = tmp_path / "README.md"
-    copy.write_text(report.FIGURE.sub("", text))  # the tables alone
+    copy.write_text(words.WORD.sub("", report.FIGURE.sub("", text)))  # the tables alone
     assert report.update_readme(copy, tmp_path / "out") == len(tables)
     assert copy.read_text().count("| x |") == len(tables) and "\n| task |" not in copy.read_text()
 
 
 def shown(text: str) -> str:
-    """The text a reader sees of a page's figures: their values, without the comments around them."""
-    return report.FIGURE.sub(lambda match: match["value"], text)
+    """The text a reader sees of a page's figures and judgements: their values, without the comments around them."""
+    return words.WORD.sub(lambda match: match["words"], report.FIGURE.sub(lambda match: match["value"], text))
 
 
 def test_a_figure_is_the_cell_its_placeholder_names(tmp_path):
@@ -107,16 +108,17 @@ def test_a_figure_is_the_cell_its_placeholder_names(tmp_path):
                                         "| B-v1 | 3 | 0.05 |\n")
     text = "floor <!--fig:movavg|B-v1|floor-->0.2<!--/fig--> of <!--fig:movavg|B-v1|seeds-->?<!--/fig--> seeds"
     assert shown(report.fill_figures(text, tmp_path, "page")) == "floor 0.05 of 3 seeds"
-    for bad, words in (("movavg|C-v1|floor", "0 rows"), ("movavg|A-v1|mean", "no column 'mean'"),
-                       ("gaits|A-v1|floor", "gaits.md is not among")):
-        with pytest.raises(report.ReportError, match=re.escape(words)):
+    for bad, message in (("movavg|C-v1|floor", "0 rows"), ("movavg|A-v1|mean", "no column 'mean'"),
+                         ("gaits|A-v1|floor", "gaits.md is not among")):
+        with pytest.raises(report.ReportError, match=re.escape(message)):
             report.fill_figures(f"<!--fig:{bad}-->1<!--/fig-->", tmp_path, "page")
 
 
 def typed_numbers(text: str) -> set[str]:
     """The numbers of `text` that no figure placeholder or generated table fills in, leaving out links' targets,
     code, the article's words (in quotes) and T/2."""
-    prose = re.sub(r"\]\([^)]*\)|`[^`]*`|\"[^\"]*\"|T/2", "]", report.README_TABLE.sub("", report.FIGURE.sub("", text)))
+    prose = re.sub(r"\]\([^)]*\)|`[^`]*`|\"[^\"]*\"|T/2", "]",
+                   report.README_TABLE.sub("", words.WORD.sub("", report.FIGURE.sub("", text))))
     return {number.rstrip(",.") for number in re.findall(r"(?<![\w.-])\d[\d,.]*%?(?![\w])", prose)}
 
 
@@ -135,6 +137,7 @@ READING_CONSTANTS = CONSTANTS | {"0", "5%", "80%", "0.5", "500", "0.4", "1,500"}
 def test_every_number_of_a_reading_is_a_figure_of_the_committed_report(page, start, end, constants, least):
     text = (ROOT / page).read_text()
     assert report.fill_figures(text, ROOT / "results" / "report", page) == text  # every figure as report.py has it
+    assert report.fill_words(text, ROOT / "results" / "report", page) == text  # every judgement as the data say
     reading = text[text.index(start):text.index(end) if end else None]
     typed = typed_numbers(reading) - constants
     assert not typed, f"numbers typed by hand: {sorted(typed)}"
@@ -188,3 +191,37 @@ def test_the_docs_table_of_the_tasks_settings_is_the_registrys():
     text = (ROOT / "docs" / "method.md").read_text()
     block = text.split("<!-- tasks.settings_help:", 1)[1].split("```text\n", 1)[1].split("\n```", 1)[0]
     assert block == tasks.settings_help(dataclasses.asdict(ppo_clip.Args())), "paste tasks.settings_help's text"
+
+
+def test_the_words_of_a_judgement_are_computed_from_the_interval():
+    assert [words.against_even_odds(*ci) for ci in ((0.1, 0.49), (0.3, 0.5), (0.5, 0.8), (0.51, 0.9))] == [
+        "lies below even odds", "contains even odds", "contains even odds", "lies above even odds"]
+    assert [words.effect(*ci) for ci in ((0.1, 0.4), (0.43, 0.83), (0.6, 0.7))] == [
+        "hurts", "neither helps nor hurts clearly", "helps"]
+    assert [words.told_apart(*ci) for ci in ((-3.0, -0.1), (-1.0, 2.0), (0.0, 4.0), (0.2, 4.0))] == [
+        "told apart", "not told apart", "not told apart", "told apart"]
+    assert words.agreeing(["≈", "↑", "≈", "↓", "≈"]) == "3 of 5"
+
+
+def test_a_judgement_is_its_rows_word_and_rows_that_disagree_are_an_error(tmp_path):
+    (tmp_path / "improvement.md").write_text("| strategy | P(improves on constant) | CI low | CI high |\n"
+                                             "|---|---|---|---|\n| linear | 0.3 | 0.2 | 0.4 |\n"
+                                             "| zshape | 0.4 | 0.3 | 0.45 |\n| movavg | 0.6 | 0.45 | 0.7 |\n")
+    text = "every interval <!--word:odds|improvement|linear;zshape-->contains even odds<!--/word-->"
+    assert shown(report.fill_words(text, tmp_path, "page")) == "every interval lies below even odds"
+    for bad, message in (("odds|improvement|linear;movavg", "its rows do not agree"),
+                         ("odds|improvement|cosine", "0 rows"), ("colour|improvement|linear", "unknown kind")):
+        with pytest.raises(report.ReportError, match=message):
+            report.fill_words(f"<!--word:{bad}-->x<!--/word-->", tmp_path, "page")
+
+
+@pytest.mark.parametrize("page", ["README.md", "results/README.md"])
+def test_a_word_flipped_by_hand_is_not_what_the_data_say(page):
+    text = (ROOT / page).read_text()
+    judgements = list(words.WORD.finditer(text))
+    assert judgements  # the page writes its judgements as words computed from the tables
+    for match in judgements:
+        other = {"contains even odds": "lies above even odds", "lies below even odds": "contains even odds"}.get(
+            match["words"], "not " + match["words"])
+        flipped = text[:match.start("words")] + other + text[match.end("words"):]
+        assert report.fill_words(flipped, ROOT / "results" / "report", page) != flipped

@@ -1,0 +1,78 @@
+"""The words of a reading's judgements, computed from the tables like its numbers: one function per kind of word.
+
+A page writes a judgement as <!--word:KIND|TABLE|ROWS-->WORDS<!--/word-->; report.py --readme replaces WORDS with
+what KIND's function says of TABLE.md's rows (ROWS: `;`-separated rows, each named by its first cells as a figure's
+row is, comma-separated). A judgement about several rows ("every interval ...") needs all of them to agree: where
+they do not, the page must be rewritten, and ReportError says so. tests/test_readme.py checks that every word of the
+committed pages is what the data say, so a word flipped by hand ("below" for "above") fails.
+
+    odds     an interval of P(improves) (its CI low and CI high) against even odds, 0.5:
+             "lies below even odds" / "contains even odds" / "lies above even odds"
+    effect   the same interval as what a strategy does against constant: "hurts" / "neither helps nor hurts
+             clearly" / "helps"
+    apart    a Welch interval of a difference of means (CI low, CI high) against 0: "told apart" / "not told apart"
+    agree    of a row's marked cells (ours · the reference's, then ≈, ↑ or ↓), how many agree: "N of M"
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+
+EVEN_ODDS = 0.5
+
+
+def against_even_odds(low: float, high: float) -> str:
+    """Where a 95% interval of a probability of improvement lies against even odds."""
+    if high < EVEN_ODDS:
+        return "lies below even odds"
+    if low > EVEN_ODDS:
+        return "lies above even odds"
+    return "contains even odds"
+
+
+def effect(low: float, high: float) -> str:
+    """What an interval of P(improves on constant) shows a strategy to do: an interval on one side of even odds
+    shows it; one that contains even odds shows neither."""
+    return {"lies below even odds": "hurts", "lies above even odds": "helps",
+            "contains even odds": "neither helps nor hurts clearly"}[against_even_odds(low, high)]
+
+
+def told_apart(low: float, high: float) -> str:
+    """Whether a 95% interval of a difference of means leaves out 0."""
+    return "not told apart" if low <= 0 <= high else "told apart"
+
+
+def agreeing(marks: list[str]) -> str:
+    """How many of a row's marks say ≈ (ours agrees with the reference), of all of them."""
+    return f"{sum(mark == '≈' for mark in marks)} of {len(marks)}"
+
+
+def interval(cells: dict[str, str]) -> tuple[float, float]:
+    return float(cells["CI low"]), float(cells["CI high"])
+
+
+def row_marks(cells: dict[str, str]) -> list[str]:
+    """The marks that end a comparison row's cells ("500.0 ± 0.0 · 423.4 ± 1.0 ↑"), those that have one."""
+    return [match[0] for value in cells.values() if (match := re.search(r"[≈↑↓]$", value.strip()))]
+
+
+# KIND: what it reads of a row (its cells by column), and the word it makes of that.
+KINDS: dict[str, Callable[[dict[str, str]], str]] = {
+    "odds": lambda cells: against_even_odds(*interval(cells)),
+    "effect": lambda cells: effect(*interval(cells)),
+    "apart": lambda cells: told_apart(*interval(cells)),
+    "agree": lambda cells: agreeing(row_marks(cells)),
+}
+
+WORD = re.compile(r"<!--word:(?P<kind>\w+)\|(?P<table>[\w.-]+)\|(?P<rows>[^>]*?)-->(?P<words>.*?)<!--/word-->")
+
+
+def judgement(kind: str, rows: list[dict[str, str]]) -> str:
+    """KIND's word for every row of `rows`; ValueError if the rows do not all give the same one."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown kind of word {kind!r}; the kinds: {', '.join(KINDS)}")
+    words = {KINDS[kind](cells) for cells in rows}
+    if len(words) != 1:
+        raise ValueError(f"its rows do not agree ({', '.join(sorted(words))}): say it of each")
+    return words.pop()
