@@ -17,8 +17,9 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
     metric_I, metric_II       Metric I (mean return of all training episodes) and II (of the last 100): task ×
                               strategy, mean ± std over seeds
     metric_I_vs_REF, ...      with --reference: ours beside the reference's cell ("—" if it has none), and a mark
-    best_counts               per strategy and metric: in how many tasks it had the best mean (of those where every
-                              strategy ran; a tie counts for each tied strategy)
+    best_counts[_GROUP]       per strategy and metric: in how many of the study's tasks it had the best mean (of those
+                              where every strategy ran; a tie counts for each tied strategy); best_counts_mujoco:
+                              the same over the tasks beyond the study, apart
     order                     per task where every strategy ran: the strategies ranked by their Metric II mean,
                               beside the article's ranking (its Table III) and whether the two are the same
     threshold                 per task × strategy: how many runs the mean of 100 consecutive training episodes takes

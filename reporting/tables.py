@@ -188,17 +188,29 @@ def headline_table(variants: list[Variant], out: Path) -> str:
 
 def best_count_table(variant: Variant) -> list[str]:
     """Per strategy, the number of tasks where its mean was the highest, over the tasks where every strategy has runs
-    (a task where only some ran would credit those); a tie counts for each tied strategy."""
-    counts = {label: dict.fromkeys(variant.schedules, 0) for label in variant.cells}
-    tasks = [env_id for env_id in variant.envs if all((env_id, s) in variant.cells["I"] for s in variant.schedules)]
-    for (label, cells), env_id in itertools.product(variant.cells.items(), tasks):
-        means = {s: cells[(env_id, s)].mean() for s in variant.schedules}
-        for schedule, mean in means.items():
-            counts[label][schedule] += bool(np.isclose(mean, max(means.values())))
-    rows = [[schedule, *(str(counts[label][schedule]) for label in variant.cells)] for schedule in variant.schedules]
-    return [variant.write("best_counts", ["strategy", "Metric I", "Metric II"], rows,
-                          "Tasks in which each strategy had the best mean", f"of the {len(tasks)} where every "
-                          "strategy ran; a tie counts for each tied strategy")]
+    (a task where only some ran would credit those); a tie counts for each tied strategy. The study's tasks are
+    counted together (best_counts, at most the study's nine), and each group that extends the study on its own
+    (best_counts_mujoco): their tasks are not the study's."""
+    complete = [env_id for env_id in variant.envs if all((env_id, s) in variant.cells["I"] for s in variant.schedules)]
+    groups = {"": ("the study's tasks", [env_id for env_id in complete if env_id in study_tasks()])}
+    for group in EXTENSIONS:
+        groups[f"_{group}"] = (f"the {group} tasks, beyond the study",
+                               [env_id for env_id in complete if env_id in TASK_GROUPS[group]])
+    written = []
+    for name, (which, counted) in groups.items():
+        if not counted:  # a variant of the robots alone (--settings cleanrl) has no study task to count
+            continue
+        counts = {label: dict.fromkeys(variant.schedules, 0) for label in variant.cells}
+        for (label, cells), env_id in itertools.product(variant.cells.items(), counted):
+            means = {s: cells[(env_id, s)].mean() for s in variant.schedules}
+            for schedule, mean in means.items():
+                counts[label][schedule] += bool(np.isclose(mean, max(means.values())))
+        rows = [[schedule, *(str(counts[label][schedule]) for label in variant.cells)]
+                for schedule in variant.schedules]
+        written.append(variant.write(f"best_counts{name}", ["strategy", "Metric I", "Metric II"], rows,
+                                     "Tasks in which each strategy had the best mean", f"of {which}, the "
+                                     f"{len(counted)} where every strategy ran; a tie counts for each tied strategy"))
+    return written
 
 
 def ranked(means: dict[str, float]) -> str:

@@ -497,8 +497,25 @@ def test_best_counts_leave_out_tasks_where_a_strategy_has_not_run(tmp_path):
     assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
     counts = {row[0]: row[1:] for row in read_csv(out / "best_counts.csv")[1:]}
     assert counts == {"constant": ["2", "2"], "zshape": ["1", "1"]}
-    assert "Of the 2 where every strategy ran; a tie counts for each tied strategy;" in (
+    assert "Of the study's tasks, the 2 where every strategy ran; a tie counts for each tied strategy;" in (
         out / "best_counts.md").read_text()
+    assert not (out / "best_counts_mujoco.md").exists()  # Hopper-v5 has constant alone
+
+
+def test_best_counts_count_the_study_tasks_apart_from_those_beyond_it(tmp_path):
+    for seed in (1, 2, 3):
+        for env_id, levels in (("CartPole-v1", (100.0, 90.0)), ("Hopper-v5", (1000.0, 2000.0)),
+                               ("Walker2d-v5", (500.0, 900.0))):
+            for schedule, level in zip(("constant", "zshape"), levels, strict=True):
+                make_run(tmp_path / "runs", env_id, schedule, seed, [level] * 100, summary=True)
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
+    study = {row[0]: row[1:] for row in read_csv(out / "best_counts.csv")[1:]}
+    mujoco = {row[0]: row[1:] for row in read_csv(out / "best_counts_mujoco.csv")[1:]}
+    assert study == {"constant": ["1", "1"], "zshape": ["0", "0"]}  # the study's tasks only, at most its nine
+    assert mujoco == {"constant": ["0", "0"], "zshape": ["2", "2"]}
+    assert "Of the mujoco tasks, beyond the study, the 2 where every strategy ran" in (
+        out / "best_counts_mujoco.md").read_text()
 
 
 def test_envpool_runs_are_a_variant_of_their_own(tmp_path):
