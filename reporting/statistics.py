@@ -22,6 +22,18 @@ def per_cell(runs: list[FinishedRun], metric: str) -> dict[tuple[str, str], np.n
     return {key: np.array(values) for key, values in cells.items()}
 
 
+def holm(p_values: list[float]) -> list[float]:
+    """Holm's step-down adjustment of a table's p-values for its number of tests (NaN: no test, left out): the
+    k-th smallest of m becomes max over j <= k of min(1, (m - j + 1)·p_(j)), so that "p < 0.05 after Holm" keeps the
+    chance of any false alarm in the table at 5%."""
+    tested = sorted((p, i) for i, p in enumerate(p_values) if not math.isnan(p))
+    adjusted, running = [float("nan")] * len(p_values), 0.0
+    for rank, (p, i) in enumerate(tested):
+        running = max(running, min(1.0, (len(tested) - rank) * p))
+        adjusted[i] = running
+    return adjusted
+
+
 def mean_std(values: np.ndarray) -> tuple[float, float]:
     return float(values.mean()), float(values.std(ddof=1)) if len(values) > 1 else float("nan")
 

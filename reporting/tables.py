@@ -33,6 +33,7 @@ from reporting.finished import (
 )
 from reporting.statistics import (
     agreement,
+    holm,
     how_made,
     improvement_estimates,
     improvement_probability,
@@ -371,28 +372,33 @@ def comparison_table(runs: list[FinishedRun], against: list[FinishedRun], out: P
             raise ReportError(f"--against has no run for {run.path}")
         cells.setdefault((run.variant, run.env_id, run.schedule), []).append(
             (run.metric_two, other.metric_two))
-    header = ["task", "strategy", "seeds", names[0], names[1], "Welch p", "agrees", f"P({names[0]} > {names[1]})"]
-    rows, by_task, tasks = [], {}, ordered_tasks({env_id for _, env_id, _ in cells})
+    header = ["task", "strategy", "seeds", names[0], names[1], "Welch p", "after Holm", "agrees",
+              f"P({names[0]} > {names[1]})"]
+    rows, by_task, tasks, p_values = [], {}, ordered_tasks({env_id for _, env_id, _ in cells}), []
     for (variant, env_id, schedule), pairs in sorted(cells.items(), key=lambda item: (
             item[0][0], tasks.index(item[0][1]), list(SCHEDULES).index(item[0][2]))):
         ours, theirs = (np.array(side) for side in zip(*pairs, strict=True))
-        p_value = welch_p(ours, theirs)
+        p_values.append(welch_p(ours, theirs))
         task = env_id + variant
         by_task.setdefault(task, []).append((ours, theirs))
         rows.append([task, schedule, str(len(ours)), "{:.1f} ± {:.1f}".format(*mean_std(ours)),
-                     "{:.1f} ± {:.1f}".format(*mean_std(theirs)), f"{p_value:.3f}", "≈" if p_value >= 0.01 else "✗",
+                     "{:.1f} ± {:.1f}".format(*mean_std(theirs)), f"{p_values[-1]:.3f}", "",
+                     "≈" if p_values[-1] >= 0.01 else "✗",
                      f"{improvement_probability(ours[:, None], theirs[:, None]):.2f}"])
+    for row, adjusted in zip(rows, holm(p_values), strict=True):
+        row[6] = f"{adjusted:.3f}"
     estimates = improvement_estimates({task: [np.stack([ours for ours, _ in pairs], axis=1),
                                               np.stack([theirs for _, theirs in pairs], axis=1)]
                                        for task, pairs in by_task.items()})
     for task, (point, low, high) in estimates.items():
-        rows.append([task, "all", str(sum(len(ours) for ours, _ in by_task[task])), "", "", "", "",
+        rows.append([task, "all", str(sum(len(ours) for ours, _ in by_task[task])), "", "", "", "", "",
                      f"{point:.2f} ({low:.2f}-{high:.2f})"])
     with open(out / "comparison.csv", "w", newline="") as file:
         csv.writer(file).writerows([header, *rows])
     return write_markdown(out / "comparison.md", header, rows, f"Metric II, {names[0]} against {names[1]}, the "
-                          "same task, strategy and seeds", "Welch's p, ≈ where p ≥ 0.01, and the probability of "
-                          "the higher Metric II (all: over the task's cells, 95% CI)")
+                          "same task, strategy and seeds", f"Welch's p, ≈ where p ≥ 0.01, beside it after Holm's "
+                          f"adjustment for the table's {len(p_values)} tests, and the probability of the higher Metric "
+                          "II (all: over the task's cells, 95% CI)")
 
 
 def backend_table(runs: list[FinishedRun], out: Path) -> list[str]:
@@ -409,23 +415,27 @@ def backend_table(runs: list[FinishedRun], out: Path) -> list[str]:
     if not cells:
         return []
     header = ["task", "strategy", "seeds", "gymnasium, each seed", "EnvPool, each seed", "gymnasium", "EnvPool",
-              "Welch p", "agrees"]
-    rows, tasks = [], ordered_tasks({env_id for env_id, _, _ in cells})
+              "Welch p", "after Holm", "agrees"]
+    rows, tasks, p_values = [], ordered_tasks({env_id for env_id, _, _ in cells}), []
     for (env_id, variant, schedule), seeds in sorted(cells.items(), key=lambda item: (
             tasks.index(item[0][0]), item[0][1], list(SCHEDULES).index(item[0][2]))):
         numbers, gymnasium, envpool = (np.array(side) for side in zip(*seeds, strict=True))
         tested = len(numbers) >= MIN_SEEDS
         p_value = welch_p(envpool, gymnasium) if tested else float("nan")
+        p_values.append(p_value)
         rows.append([env_id + variant, schedule, ", ".join(str(seed) for seed in numbers),
                      ", ".join(f"{value:.1f}" for value in gymnasium), ", ".join(f"{value:.1f}" for value in envpool),
                      *(("{:.1f} ± {:.1f}" if len(side) > 1 else "{:.1f}").format(*mean_std(side))
                        for side in (gymnasium, envpool)),
-                     f"{p_value:.2f}" if tested else "—", ("≈" if p_value >= 0.05 else "✗") if tested else ""])
+                     f"{p_value:.2f}" if tested else "—", "", ("≈" if p_value >= 0.05 else "✗") if tested else ""])
+    for row, adjusted in zip(rows, holm(p_values), strict=True):
+        row[8] = "—" if math.isnan(adjusted) else f"{adjusted:.2f}"
     with open(out / "backends.csv", "w", newline="") as file:
         csv.writer(file).writerows([header, *rows])
     return [write_markdown(out / "backends.md", header, rows, "Metric II on EnvPool's envs and on gymnasium's, the "
                            "same task, settings, strategy and seeds", f"Welch's p, ≈ where p ≥ 0.05, with "
-                           f"{MIN_SEEDS} seeds or more on each side; each run's gait in gaits.md")]
+                           f"{MIN_SEEDS} seeds or more on each side, beside it after Holm's adjustment for the "
+                           f"table's {sum(not math.isnan(p) for p in p_values)} tests; each run's gait in gaits.md")]
 
 
 def gait_table(runs: list[FinishedRun], out: Path) -> list[str]:

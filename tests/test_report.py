@@ -796,3 +796,13 @@ def test_order_table_ranks_the_strategies_beside_the_articles_ranking(tmp_path):
                     ["Acrobot-v1", "5", "constant > zshape > linear", "constant > zshape > linear", "yes"],
                     ["Hopper-v5", "4", "linear > constant > zshape", "—", "—"]]
     assert report.table_cell(out, "order", "Acrobot-v1", "ours") == "constant > zshape > linear"
+
+
+def test_holm_adjusts_each_p_value_for_the_tables_tests():
+    from reporting.statistics import holm
+
+    # m = 4 tests: 4·0.01, max(0.04, 3·0.02), max(0.06, 2·0.04), max(0.08, 1·0.5); NaN is no test and stays so
+    adjusted = holm([0.04, 0.5, float("nan"), 0.01, 0.02])
+    assert adjusted[:2] == pytest.approx([0.08, 0.5]) and adjusted[3:] == pytest.approx([0.04, 0.06])
+    assert np.isnan(adjusted[2])
+    assert holm([0.3, 0.9]) == pytest.approx([0.6, 0.9]) and holm([0.6, 0.7]) == [1.0, 1.0]
