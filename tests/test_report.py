@@ -466,10 +466,13 @@ def test_a_directory_of_runs_against_another(tmp_path):
     out = tmp_path / "out"
     assert report.main([str(tmp_path / "population"), "--against", str(tmp_path / "single"), "--out", str(out)]) == 0
     rows = {tuple(row[:2]): row for row in csv.reader(open(out / "comparison.csv"))}
-    assert rows[("CartPole-v1", "constant")][3:8] == ["500.0 ± 0.0", "500.0 ± 0.0", "1.000", "≈", "0.50"]
-    assert rows[("Acrobot-v1", "zshape")][5:8] == ["1.000", "≈", "0.50"]
-    assert rows[("Acrobot-v1", "linear")][6:8] == ["✗", "1.00"]
-    assert rows[("Acrobot-v1", "all")][2] == "10" and rows[("Acrobot-v1", "all")][7].startswith("0.75 (")
+    # Welch p, then after Holm for the 3 tests: the smallest times 3, the others times 2 and 1, at most 1
+    assert rows[("CartPole-v1", "constant")][3:9] == ["500.0 ± 0.0", "500.0 ± 0.0", "1.000", "1.000", "≈", "0.50"]
+    assert rows[("Acrobot-v1", "zshape")][5:9] == ["1.000", "1.000", "≈", "0.50"]
+    linear_p = stats.ttest_ind([-80.0 + 0.1 * s for s in range(1, 6)], [-120.0 + 0.1 * s for s in range(1, 6)],
+                               equal_var=False).pvalue
+    assert rows[("Acrobot-v1", "linear")][5:9] == [f"{linear_p:.3f}", f"{3 * linear_p:.3f}", "✗", "1.00"]
+    assert rows[("Acrobot-v1", "all")][2] == "10" and rows[("Acrobot-v1", "all")][8].startswith("0.75 (")
     assert not any(row[0] == "Pendulum-v1" for row in rows.values())
     assert "population against single" in (out / "comparison.md").read_text()
 
@@ -567,15 +570,15 @@ def test_envpool_runs_are_checked_against_the_same_seeds_on_gymnasium(tmp_path):
     assert report.main([str(tmp_path / "runs"), "--out", str(out)]) == 0
     rows = read_csv(out / "backends.csv")
     assert rows[0] == ["task", "strategy", "seeds", "gymnasium, each seed", "EnvPool, each seed", "gymnasium",
-                       "EnvPool", "Welch p", "agrees"]
+                       "EnvPool", "Welch p", "after Holm", "agrees"]
     assert rows[1] == ["Pendulum-v1", "constant", "1, 2, 3", "101.0, 102.0, 103.0", "111.0, 112.0, 113.0",
-                       "102.0 ± 1.0", "112.0 ± 1.0", "0.00", "✗"]
+                       "102.0 ± 1.0", "112.0 ± 1.0", "0.00", "0.00", "✗"]  # Holm over the 2 tests: ×2, ×1
     hopper = rows[2]
     assert hopper[:5] == ["Hopper-v5__cleanrl", "constant", "1, 2, 3", "2001.0, 2002.0, 2003.0",
                           "2101.0, 2202.0, 2303.0"]
     p_value = stats.ttest_ind([2101, 2202, 2303], [2001, 2002, 2003], equal_var=False).pvalue
-    assert hopper[7:] == [f"{p_value:.2f}", "≈" if p_value >= 0.05 else "✗"] and p_value >= 0.05
-    assert rows[3] == ["Walker2d-v5", "constant", "1", "900.0", "950.0", "900.0", "950.0", "—", ""]
+    assert hopper[7:] == [f"{p_value:.2f}", f"{p_value:.2f}", "≈" if p_value >= 0.05 else "✗"] and p_value >= 0.05
+    assert rows[3] == ["Walker2d-v5", "constant", "1", "900.0", "950.0", "900.0", "950.0", "—", "—", ""]
     assert len(rows) == 4  # the EnvPool seeds without a gymnasium twin are left out
 
 
