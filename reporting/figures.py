@@ -153,6 +153,38 @@ def improvement_figure(path: Path, estimates: dict, tasks: list[str], title: str
     return save_figure(figure, path)
 
 
+def forest_figure(path: Path, by_set: dict[str, dict], title: str) -> Path:
+    """The answer at a glance: P(strategy > constant) with its 95% interval, one row per strategy, for each set of
+    tasks (a task group, and all of them), even odds marked; an interval wholly left of it is a strategy that loses
+    to constant there, wholly right one that wins."""
+    count = sum(len(estimates) for estimates in by_set.values())
+    figure, ax = plt.subplots(figsize=(6.5, 1.2 + 0.28 * count + 0.35 * len(by_set)))
+    drawn = [schedule for estimates in by_set.values() for schedule in estimates]
+    order = [*SCHEDULES, *(schedule for schedule in dict.fromkeys(drawn) if schedule not in SCHEDULES)]
+    colors = {schedule: f"C{order.index(schedule)}" for schedule in drawn}  # each strategy's colour of the curves
+    y, ticks, labels = 0.0, [], []
+    for band, (name, estimates) in enumerate(by_set.items()):
+        top = y
+        ax.text(0.01, y - 0.55, name, fontsize=8, fontweight="bold", va="center")
+        y += 0.4
+        for schedule, (point, low, high) in estimates.items():
+            ax.errorbar(point, y, xerr=[[point - low], [high - point]], fmt="o", capsize=3, color=colors[schedule])
+            ticks.append(y)
+            labels.append(schedule)
+            y += 1
+        if band % 2 == 0:
+            ax.axhspan(top - 1, y - 0.5, color="0.94", zorder=0)
+        y += 0.5
+    ax.axvline(0.5, color="black", linestyle=":", linewidth=1)
+    ax.set_yticks(ticks, labels, fontsize=8)
+    ax.set_xticks([0, 0.25, 0.5, 0.75, 1], ["0", "0.25", "0.5\neven odds", "0.75", "1"], fontsize=8)
+    ax.set(xlim=(0, 1), ylim=(y - 0.5, -1))
+    ax.set_xlabel(f"P(a run of the strategy beats one of {BASELINE}), 95% CI", fontsize=8)
+    ax.set_title(title, fontsize=9, wrap=True)
+    figure.tight_layout()
+    return save_figure(figure, path)
+
+
 def objective_figure(out: Path, clip_init: float = 0.2, fractions=(0.0, 0.5, 0.9)) -> Path:
     """min(r·Â, clip(r, 1 − ε_t, 1 + ε_t)·Â) against r, for Â = +1 and Â = −1, with the linear strategy's ε_t."""
     import torch

@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 from scipy import stats
 
-from reporting.figures import improvement_figure
+from reporting.figures import forest_figure, improvement_figure
 from reporting.finished import (
     BASELINE,
     GAITS,
@@ -337,16 +337,21 @@ def improvement_tables(variant: Variant) -> list[str]:
         return []
     sets = {"": tasks, **{f"_{group}": [env_id for env_id in tasks if env_id in members]
                           for group, members in TASK_GROUPS.items() if group not in EXTENSIONS}}
-    sections = []
+    sections, forest = [], {}
     for name, subset in sets.items():
         if not subset or (name and subset == tasks):
             continue
-        estimates = probability_of_improvement(cells, subset, variant.schedules)
+        estimates = forest[name.lstrip("_") or f"all {len(subset)} tasks"] = probability_of_improvement(
+            cells, subset, variant.schedules)
         sections.append(variant.write(f"improvement{name}", IMPROVEMENT_HEADER, improvement_rows(estimates),
                                       f"Probability that a run of the strategy has a higher Metric II than a run of "
                                       f"{BASELINE} on the same task", f"rliable's, the mean over {', '.join(subset)}, "
                                       "with 95% stratified bootstrap CIs"))
         improvement_figure(variant.out / f"improvement{name}{variant.suffix}.png", estimates, subset, variant.title)
+    forest = {name: forest[name] for name in sorted(forest, key=lambda name: name.startswith("all"))}  # all last
+    if len(forest) > 1:  # groups beside all the tasks (one set alone is improvement.png)
+        forest_figure(variant.out / f"improvement_forest{variant.suffix}.png", forest,
+                      f"Does a strategy beat constant? By task group, then over all;\n{variant.title}")
     return sections
 
 

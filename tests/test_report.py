@@ -143,8 +143,8 @@ def test_every_figure_is_written(tmp_path, figures):
     assert report.main([str(tmp_path), "--out", str(tmp_path / "out")]) == 0
     assert sorted(figures) == sorted([
         "curves_classic.png", "curves_pybullet.png", "schedules.png", "improvement.png", "improvement_classic.png",
-        "improvement_pybullet.png", "clipped_objective.png", f"curves_classic{NO_BOOTSTRAP_SUFFIX}.png",
-        f"schedules{NO_BOOTSTRAP_SUFFIX}.png"])
+        "improvement_pybullet.png", "improvement_forest.png", "clipped_objective.png",
+        f"curves_classic{NO_BOOTSTRAP_SUFFIX}.png", f"schedules{NO_BOOTSTRAP_SUFFIX}.png"])
     for name in figures:
         assert (tmp_path / "out" / name).read_bytes().startswith(b"\x89PNG")
     classic = figures["curves_classic.png"]
@@ -157,6 +157,8 @@ def test_every_figure_is_written(tmp_path, figures):
     assert left["legend"] == ["constant", "linear", "exponential", "zshape", "movavg, CartPole-v1 (3 seeds)",
                               "movavg, Acrobot-v1 (3 seeds)"]
     assert figures["improvement.png"][0]["y"] == ["linear", "movavg"]
+    # the forest: each group's strategies, then all the tasks' (the rows of improvement_GROUP.md and improvement.md)
+    assert figures["improvement_forest.png"][0]["y"] == ["linear", "movavg"] * 3
     assert "CartPole-v1, Acrobot-v1, HopperBulletEnv-v0" in figures["improvement.png"][0]["title"]
     assert figures["schedules__no-truncation-bootstrap.png"][0]["legend"][-1] == "zshape"  # no movavg run there
     assert not (tmp_path / "out" / "curves_box2d.png").exists()  # no Box2D runs
