@@ -14,8 +14,8 @@ The file reads top to bottom:
     5. the objective    the clipped surrogate with ε_t, and the loss of one minibatch
     6. update           K epochs of minibatch Adam on the loss
     7. train            rollout → ε_t → learning rate → GAE → update → movavg's observation → logging
-The run machinery (flags, run directory, checkpoints, resume, Ctrl-C, evaluation) is runs.py; the environments and
-their wrappers are envs.py.
+The run machinery (run directory, checkpoints, resume, Ctrl-C, evaluation) is runs.py, the flags and the order of a
+run's settings configuration.py, the tasks tasks.py, the environments and their wrappers envs.py.
 
 Train CartPole with the study's settings (python ppo_clip.py --help lists every flag):  python ppo_clip.py
 """
