@@ -3,11 +3,12 @@
     python report.py results                                  # writes results/report/
     python report.py runs/paper --out DIR --reference references/article_tables.tsv
     python report.py results --reference references/article_tables.tsv --reference references/authors_runs.tsv \
-        --readme results/README.md                            # results/report/ and the tables of results/README.md
+        --readme README.md results/*.md                       # results/report/, and the pages that show it
 
 --readme also fills in the page's figures: <!--fig:TABLE|ROW|COLUMN-->VALUE<!--/fig--> becomes the cell of TABLE.md in
 COLUMN, in the row whose first cells are ROW's comma-separated values, so that a number of the prose is the table's;
-and its judgements, <!--word:KIND|TABLE|ROWS-->WORDS<!--/word-->, the words reporting/words.py computes from the rows.
+and its judgements, <!--word:KIND|TABLE|ROWS-->WORDS<!--/word-->, the words reporting/words.py computes from the rows;
+and the legend of a task group's page, <!--legend-->...<!--/legend-->, LEGEND.
 
 Reads every run directory under RUNS_DIR (config.json, episodes.csv, updates.csv, summary.json or checkpoint.pt)
 and writes, for each variant of the runs (the way they were made: bootstrapped on gymnasium's envs, the default;
@@ -24,6 +25,9 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               beside the article's ranking (its Table III) and whether the two are the same
     threshold                 per task × strategy: how many runs the mean of 100 consecutive training episodes takes
                               to the task's threshold (THRESHOLDS, else gymnasium's reward_threshold), and when
+    leave_one_task_out, leave_one_seed_out
+                              P(improves on constant) over the study's tasks with each task, and each seed, left
+                              out: how much the answer leans on one of them
     welch_ci                  95% Welch t interval of Metric II(strategy) − Metric II(constant), per task
     improvement[_GROUP]       (and .png) P(strategy improves on constant), rliable, 95% stratified bootstrap CIs,
                               over the study's tasks where every strategy has the most seeds (≥ 3), and each group's
@@ -48,10 +52,13 @@ __envpool), tables as NAME.md and NAME.csv, and figures:
                               Metric II, mean ± std, and its 95% Welch interval against constant's
     published                 per MuJoCo robot and variant, constant ε: our Metric II and evaluation (the range over
                               seeds) beside published PPO's (references/published_ppo.tsv)
+    missing_runs              per study task, the runs of its grid (every strategy, seeds 1–5, bootstrapped) that
+                              have not finished, a task with none among them
+    compute_total             core-hours of every finished run, per variant and in all
     curves_GROUP.png          learning curves per task group: mean over seeds, light band ± std, dark band ± s.e.
     schedules.png             ε against t/T, a panel per ε0; a strategy whose ε follows the run: the ε its runs used
     clipped_objective.png     the clipped objective against r for Â > 0 and Â < 0 at a few t
-    report.md                 all tables, and the runs that are missing or incomplete
+    report.md                 all tables, the runs that are missing or incomplete, and a link to each figure
 
 The tasks, strategies and task groups come from tasks.study_tasks(), schedules.SCHEDULES and tasks.TASK_GROUPS:
 a strategy or task registered there appears in every table and figure. Returns are the raw environment returns
@@ -75,6 +82,7 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+import time
 from pathlib import Path
 
 from reporting import words
@@ -91,6 +99,7 @@ from reporting.finished import (
 )
 from reporting.published import published_table
 from reporting.robots import mujoco_study_table, robot_improvement_tables
+from reporting.summary import compute_total_table, leave_out_tables, missing_runs_table
 from reporting.tables import TABLES, Variant, backend_table, comparison_table, gait_table, headline_table
 from reporting.twins import twins_table
 from schedules import SCHEDULES
@@ -110,7 +119,8 @@ def update_readme(readme: Path, out: Path) -> int:
         return f"<!-- {match.group(1)} -->\n{path.read_text().strip()}\n\n"
 
     text, count = README_TABLE.subn(table, readme.read_text())
-    readme.write_text(fill_words(fill_figures(text, out, f"--readme {readme}"), out, f"--readme {readme}"))
+    text = fill_figures(fill_legend(text), out, f"--readme {readme}")
+    readme.write_text(fill_words(text, out, f"--readme {readme}"))
     return count
 
 
@@ -170,6 +180,21 @@ def fill_words(text: str, out: Path, where: str) -> str:
     return words.WORD.sub(judged, text)
 
 
+# The legend that opens each page of a task group, one text for all of them: <!--legend-->\nLEGEND\n<!--/legend-->.
+LEGEND = """\
+> **Reading this page.** Metric I is the mean return of all of a run's training episodes (how it learns),
+> Metric II of its last 100 (where it ends). A cell reads "ours · the reference's", mean ± std over seeds, then a
+> mark: ≈ the two agree, ↑ / ↓ ours is higher / lower than the reference by more than the spread explains
+> ([the rules](method.md#how-a-cell-is-compared)). *Bootstrapped* runs (the default) bootstrap an episode cut at its
+> time limit from V(final observation); *as the study ran* (`--no-truncation-bootstrap`) ends it there. A Welch
+> interval is of a strategy's Metric II minus constant's: one that leaves out 0 tells the two apart."""
+LEGEND_BLOCK = re.compile(r"<!--legend-->\n.*?\n<!--/legend-->", re.S)
+
+
+def fill_legend(text: str) -> str:
+    return LEGEND_BLOCK.sub(lambda _: f"<!--legend-->\n{LEGEND}\n<!--/legend-->", text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="report.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("runs_dir", type=Path, help="directory holding the run directories (searched recursively)")
@@ -178,8 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--reference", type=Path, action="append", default=[],
                         help="a reference table (references/*.tsv) to set beside ours in the Metric I and II "
                              "tables, with the agreement of each cell; may be given more than once")
-    parser.add_argument("--readme", type=Path, action="append", default=[], help="a Markdown file whose <!-- "
-                        "results/report/NAME.md --> tables are replaced by the ones just written; may be repeated")
+    parser.add_argument("--readme", type=Path, nargs="+", action="extend", default=[], help="Markdown files whose "
+                        "<!-- results/report/NAME.md --> tables, figures, judgements and legend are replaced by the "
+                        "ones just written (--readme README.md results/*.md); may be repeated")
     parser.add_argument("--against", type=Path, help="instead of the study's tables, OUT/comparison.md: each cell "
                         "of RUNS_DIR beside the runs of the same keys under this directory (made another way)")
     return parser
@@ -201,14 +227,14 @@ def checked_references(args) -> list[Reference]:
 
 def write_report(runs: list[FinishedRun], problems: list[str], references: list[Reference], out: Path, args) -> None:
     """Every variant's tables and figures, the headline, the gaits and the objective figure, and report.md."""
-    sections, variants = [], []
+    sections, variants, started = [], [], time.time()
     for suffix in sorted({run.variant for run in runs}):  # the default way first
         variant_runs, title = [run for run in runs if run.variant == suffix], variant_title(suffix)
         variants.append(variant := Variant(variant_runs, ordered_tasks({run.env_id for run in variant_runs}),
                                            ordered({run.schedule for run in variant_runs}, SCHEDULES), out, suffix,
                                            title, references))
         sections.append(f"## {title[0].upper()}{title[1:]}")
-        for table in TABLES:
+        for table in (*TABLES, leave_out_tables):
             sections += table(variant)
         for group, members in TASK_GROUPS.items():
             if any(run.env_id in members for run in variant_runs):
@@ -221,10 +247,13 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
     sections += gait_table(runs, out) + backend_table(runs, out)
     sections += published_table(runs, out)
     sections += twins_table(runs, out)
+    sections += missing_runs_table(runs, out) + compute_total_table(runs, out)
     objective_figure(out)
     problem_section = "\n".join(["### Missing or incomplete runs", "", *(f"- {p}" for p in problems or ["none"])])
-    (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}",
-                                                f"{len(runs)} finished runs.", *sections, problem_section]) + "\n")
+    drawn = sorted(path.name for path in out.glob("*.png") if path.stat().st_mtime >= started - 1)
+    figure_section = "\n".join(["## Figures", "", *(f"- [{name}]({name})" for name in drawn)])
+    (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}", f"{len(runs)} "
+                                                "finished runs.", *sections, problem_section, figure_section]) + "\n")
 
 
 def main(argv: list[str] | None = None) -> int:

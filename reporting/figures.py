@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -100,9 +101,10 @@ def schedule_figure(path: Path, runs: list[FinishedRun], title: str) -> Path:
 
     fractions = np.linspace(0, 1, 401)
     clip_inits = sorted({run.clip_init for run in runs})
-    figure, axes = plt.subplots(1, len(clip_inits), figsize=(7.5 * len(clip_inits), 4.5), squeeze=False)
+    # a panel per ε0, one under the other, each with its legend beside it: the figure reads at a page's width
+    figure, axes = plt.subplots(len(clip_inits), 1, figsize=(9, 0.6 + 3.2 * len(clip_inits)), squeeze=False)
     colors = strategy_colors()
-    for ax, clip_init in zip(axes[0], clip_inits, strict=True):
+    for ax, clip_init in zip(axes[:, 0], clip_inits, strict=True):
         for name in SCHEDULES:
             if follows_the_run(name):
                 continue
@@ -118,11 +120,11 @@ def schedule_figure(path: Path, runs: list[FinishedRun], title: str) -> Path:
                 std = seeds.std(axis=0, ddof=1)
                 ax.fill_between(fractions, mean - std, mean + std, color=line.get_color(), alpha=0.15, linewidth=0)
         tasks = ", ".join(ordered_tasks({run.env_id for run in runs if run.clip_init == clip_init}))
-        ax.set_title(f"ε0 = {clip_init:g}: {tasks}", fontsize=8)
-        ax.set(xlabel="training progress t / T", ylabel="clipping range ε")
-        ax.legend(fontsize=7, loc="upper right")
-    figure.suptitle(f"Clipping-range strategies (dashed: the ε that the runs of a strategy that follows the run "
-                    f"used); {title}", fontsize=9)
+        ax.set_title(textwrap.fill(f"ε0 = {clip_init:g}: {tasks}", 90), fontsize=8)
+        ax.set(xlabel="training progress t / T", ylabel="clipping range ε", xlim=(0, 1))
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1), frameon=False)
+    figure.suptitle(textwrap.fill(f"Clipping-range strategies (dashed: the ε that the runs of a strategy that "
+                                  f"follows the run used); {title}", 100), fontsize=9)
     return save_figure(figure, path)
 
 
@@ -140,7 +142,8 @@ def used_clip_ranges(runs: list[FinishedRun], fractions: np.ndarray) -> dict[tup
 
 
 def improvement_figure(path: Path, estimates: dict, tasks: list[str], title: str) -> Path:
-    figure, ax = plt.subplots(figsize=(6.5, 0.6 + 0.5 * len(estimates)))
+    heading = textwrap.fill(f"Over {', '.join(tasks)}; {title}", 85)  # wrapped: within the figure's width
+    figure, ax = plt.subplots(figsize=(6.5, 1.0 + 0.5 * len(estimates) + 0.15 * heading.count("\n")))
     names = list(estimates)
     points = np.array([estimates[name][0] for name in names])
     lows = np.array([estimates[name][1] for name in names])
@@ -148,8 +151,9 @@ def improvement_figure(path: Path, estimates: dict, tasks: list[str], title: str
     ax.errorbar(points, range(len(names)), xerr=[points - lows, highs - points], fmt="o", capsize=4)
     ax.axvline(0.5, color="grey", linestyle=":")
     ax.set_yticks(range(len(names)), names)
-    ax.set(xlim=(0, 1), xlabel=f"P(strategy > {BASELINE}), 95% stratified bootstrap CI")
-    ax.set_title(f"Over {', '.join(tasks)}; {title}", fontsize=8)
+    ax.set(xlim=(0, 1), xlabel=f"P(strategy > {BASELINE}), 95% stratified bootstrap CI, even odds dotted")
+    ax.invert_yaxis()  # the strategies top to bottom in their registry's order, as the tables list them
+    ax.set_title(heading, fontsize=8)
     return save_figure(figure, path)
 
 

@@ -326,15 +326,22 @@ def improvement_rows(estimates: dict) -> list[list[str]]:
             in estimates.items()]
 
 
-def improvement_tables(variant: Variant) -> list[str]:
-    """P(improves on constant) over the study's tasks with every strategy on the grid's seeds (a check's extra seeds
-    left out), and over each of its task groups' share of them (the groups that extend the study have theirs in
-    reporting/robots.py, across variants)."""
+def improvement_cells(variant: Variant) -> tuple[dict, list[str]] | None:
+    """Metric II per (task, strategy) on the grid's seeds, and the study's tasks where every strategy has them all."""
     cells = {(env_id, s): variant.grid_values("II", env_id, s) for env_id in variant.envs for s in variant.schedules}
     tasks = [env_id for env_id in variant.envs if len(variant.seeds) >= MIN_SEEDS and env_id in study_tasks()
              and all(cells[(env_id, s)] is not None for s in variant.schedules)]
     if not tasks or BASELINE not in variant.schedules or len(variant.schedules) < 2:
+        return None
+    return cells, tasks
+
+
+def improvement_tables(variant: Variant) -> list[str]:
+    """P(improves on constant) over the study's tasks, and over each of its task groups' share of them (the groups
+    that extend the study have theirs in reporting/robots.py, across variants)."""
+    if (found := improvement_cells(variant)) is None:
         return []
+    cells, tasks = found
     sets = {"": tasks, **{f"_{group}": [env_id for env_id in tasks if env_id in members]
                           for group, members in TASK_GROUPS.items() if group not in EXTENSIONS}}
     sections, forest = [], {}

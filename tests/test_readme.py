@@ -74,7 +74,8 @@ def test_a_new_task(registries, tmp_path, cli):
 
 
 @pytest.mark.parametrize("page, section, least", [("README.md", ("## Results", "## Changing the method"), 1),
-                                                  ("results/README.md", ("## The headline", None), 2)])
+                                                  ("results/README.md", ("## The headline", None), 5),
+                                                  ("results/mujoco.md", ("# Beyond", None), 2)])
 def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_path):
     """Every table of the README's Results section and of results/README.md is, to the letter, the file of
     results/report it names (as git holds it), and report.py --readme is what puts it there."""
@@ -84,7 +85,8 @@ def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_
         pytest.skip("not a git checkout")
     tables = report.README_TABLE.findall(text)
     assert len(tables) >= least
-    assert text.count("\n| task |") + text.count("\n| strategy |") == len(tables)  # no table without its file
+    starts = re.findall(r"\n\n(?:<!-- .* -->\n)?### .*\n\n(?:[^|\n].*\n\n)?\|", text)  # every table, titled
+    assert len(starts) == len(tables)  # no table without its file
     for name in tables:
         held = subprocess.run(["git", "show", f":{name}"], cwd=ROOT, capture_output=True, text=True).stdout
         assert f"<!-- {name} -->\n{held.strip()}\n\n" in text, name  # a blank line ends the table
@@ -96,6 +98,7 @@ def test_the_results_tables_are_the_committed_reports(page, section, least, tmp_
     copy.write_text(words.WORD.sub("", report.FIGURE.sub("", text)))  # the tables alone
     assert report.update_readme(copy, tmp_path / "out") == len(tables)
     assert copy.read_text().count("| x |") == len(tables) and "\n| task |" not in copy.read_text()
+    assert "<!--legend-->" not in text or report.LEGEND in text  # the legend as report.py writes it
 
 
 def shown(text: str) -> str:
@@ -131,33 +134,71 @@ CONSTANTS = {"1", "3", "5", "100", "95%"}
 READING_CONSTANTS = CONSTANTS | {"0", "5%", "80%", "0.5", "500", "0.4", "1,500"}
 
 
+# The pages of results/ that read the tables (method.md reads none), and the least figures each fills in.
+READINGS = {"results/README.md": 6, "results/classic.md": 30, "results/box2d.md": 30, "results/pybullet.md": 50,
+            "results/mujoco.md": 30, "results/across.md": 20}
+
+
 @pytest.mark.parametrize("page, start, end, constants, least", [
-    ("README.md", "Findings (", "![Learning curves", CONSTANTS, 20),
-    ("results/README.md", "## Classic control", None, READING_CONSTANTS, 150)])
+    ("README.md", "## Results", "## Changing the method", CONSTANTS, 4),
+    *((page, "\n## " if page == "results/README.md" else "<!--/legend-->", None, READING_CONSTANTS, least)
+      for page, least in READINGS.items())])
 def test_every_number_of_a_reading_is_a_figure_of_the_committed_report(page, start, end, constants, least):
     text = (ROOT / page).read_text()
     assert report.fill_figures(text, ROOT / "results" / "report", page) == text  # every figure as report.py has it
     assert report.fill_words(text, ROOT / "results" / "report", page) == text  # every judgement as the data say
+    assert report.fill_legend(text) == text  # and the legend as report.py writes it
     reading = text[text.index(start):text.index(end) if end else None]
     typed = typed_numbers(reading) - constants
     assert not typed, f"numbers typed by hand: {sorted(typed)}"
     assert reading.count("<!--fig:") >= least
 
 
-def test_results_readme_is_a_page_a_person_reads():
+def test_results_readme_is_a_summary_a_person_reads():
     page = shown((ROOT / "results" / "README.md").read_text())
-    assert len(page.encode()) <= 25 * 1024
-    assert page.count("\n| task |") == 3  # the headline, published PPO, the MuJoCo study; the rest are linked
-    for link in re.findall(r"\]\((report/[\w./-]+)\)", page):
-        assert (ROOT / "results" / link).exists(), link
+    assert len(page.encode()) <= 10 * 1024
+    sections = re.findall(r"^## (.+)$", page, re.M)
+    assert sections[0] == "The answer" and "The headline" in sections  # the answer first
+    assert page.index("report/improvement_forest.png") < page.index("## The headline")
+    for table in ("headline", "leave_one_task_out", "leave_one_seed_out", "compute_total", "missing_runs"):
+        assert f"<!-- results/report/{table}.md -->" in page, table
+    assert "after Holm" in page and "```bash\npip install -r requirements.txt\npython ppo_clip.py" in page
+    for group in ("classic.md", "box2d.md", "pybullet.md", "mujoco.md"):
+        assert f"]({group})" in page, group
+
+
+@pytest.mark.parametrize("group", ["classic", "box2d", "pybullet", "mujoco"])
+def test_a_task_groups_page_opens_with_its_legend(group):
+    page = (ROOT / "results" / f"{group}.md").read_text()
+    title, _, rest = page.partition("\n")
+    assert title.startswith("# ")
+    first = rest[:rest.index("<!--/legend-->")]  # nothing but links before the legend
+    assert f"<!--legend-->\n{report.LEGEND}\n" in first and "![" not in first and "<!--fig:" not in first
+    for word in ("Metric I ", "Metric II", "≈", "↑", "↓"):
+        assert word in report.LEGEND, word
+
+
+def test_every_figure_report_py_draws_is_shown_on_a_page():
+    listed = subprocess.run(["git", "ls-files", "results/report/*.png"], cwd=ROOT, capture_output=True, text=True)
+    if listed.returncode != 0:
+        pytest.skip("not a git checkout")
+    drawn = {Path(name).name for name in listed.stdout.split()}
+    assert len(drawn) > 20
+    pages = [ROOT / "README.md", *(ROOT / "results").glob("*.md"), *(ROOT / "docs").glob("*.md")]
+    linked = set(re.findall(r"report/([\w.-]+\.png)\)", "".join(page.read_text() for page in pages)))
+    assert {"improvement_forest.png", "schedules.png", "curves_classic.png"} <= linked  # shown where they are read
+    report_md = (ROOT / "results" / "report" / "report.md").read_text()  # and every one from report.md
+    assert set(re.findall(r"\]\(([\w.-]+\.png)\)", report_md)) == drawn
 
 
 def test_the_readme_is_a_front_door():
     readme = shown((ROOT / "README.md").read_text())
     assert len(readme.encode()) <= 16 * 1024
     results = readme[readme.index("## Results"):readme.index("## Changing the method")]
-    assert len(results.encode()) <= 4 * 1024
+    assert len(results.encode()) <= 5 * 1024
     assert "results/README.md" in results
+    answer, forest, headline = (results.index(mark) for mark in ("**Does ", "improvement_forest.png", "### Metric II"))
+    assert answer < forest < headline  # the answer, the forest plot, then the headline table
     for page in re.findall(r"\]\(((?:docs|results|benchmarks)/[\w./-]+?)(?:#[\w-]+)?\)", readme):
         assert (ROOT / page).exists(), page
 
@@ -215,7 +256,7 @@ def test_a_judgement_is_its_rows_word_and_rows_that_disagree_are_an_error(tmp_pa
             report.fill_words(f"<!--word:{bad}-->x<!--/word-->", tmp_path, "page")
 
 
-@pytest.mark.parametrize("page", ["README.md", "results/README.md"])
+@pytest.mark.parametrize("page", ["README.md", *READINGS])
 def test_a_word_flipped_by_hand_is_not_what_the_data_say(page):
     text = (ROOT / page).read_text()
     judgements = list(words.WORD.finditer(text))
