@@ -1,11 +1,13 @@
 """results/: the committed runs of the study's grid, and the report that report.py builds from them."""
 
+import csv
 import json
 import shutil
 import subprocess
 import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import report
@@ -78,3 +80,27 @@ def test_the_population_check_rebuilds_its_comparison_exactly(tmp_path):
     held = subprocess.run(["git", "show", ":checks/population/report/comparison.md"], cwd=ROOT, capture_output=True,
                           text=True)
     assert (out / "comparison.md").read_text() == held.stdout
+
+
+def test_metric_two_of_every_committed_cell_is_its_runs_last_100_episodes():
+    """Each cell of the committed metric_II tables (every variant) against a recomputation of its own from the runs'
+    episodes.csv: the mean of each run's last 100 returns, then mean ± std (ddof 1) over the cell's seeds."""
+    cells = {}
+    for episodes in sorted(RESULTS.glob("*/episodes.csv")):
+        env_id, schedule, _, *variant = episodes.parent.name.split("__")
+        with open(episodes, newline="") as file:
+            returns = [float(row["return"]) for row in csv.DictReader(file)]
+        cells.setdefault(("".join(f"__{part}" for part in variant), env_id, schedule), []).append(
+            np.mean(returns[-100:]))
+    assert len(cells) >= 80
+    tables = {}
+    for (suffix, env_id, schedule), metrics in cells.items():
+        if suffix not in tables:
+            lines = [line for line in (RESULTS / "report" / f"metric_II{suffix}.md").read_text().splitlines()
+                     if line.startswith("|")]
+            header, *rows = ([cell.strip() for cell in line.strip("|").split(" | ")] for line in lines[:1] + lines[2:])
+            tables[suffix] = {row[0]: dict(zip(header, row, strict=True)) for row in rows}
+        printed = tables[suffix][env_id][schedule].split(" (n=")[0]
+        mean = f"{np.mean(metrics):.1f}"
+        assert printed == (f"{mean} ± {np.std(metrics, ddof=1):.1f}" if len(metrics) > 1 else mean), (
+            suffix, env_id, schedule)
