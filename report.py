@@ -105,7 +105,9 @@ from reporting.twins import twins_table
 from schedules import SCHEDULES
 from tasks import TASK_GROUPS
 
-README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:[^|\n].*\n\n)?(?:\|.*\n)*\n*")
+# A table's marker, its title, the note under it (a line that is neither a row nor a heading) and its rows: what follows
+# them, a heading or a paragraph, is the page's own.
+README_TABLE = re.compile(r"<!-- (results/report/[\w.-]+\.md) -->\n### .*?\n\n(?:[^|#\n].*\n\n)?(?:\|.*\n)+\n*")
 
 
 def update_readme(readme: Path, out: Path) -> int:
@@ -187,7 +189,10 @@ LEGEND = """\
 > mark: ≈ the two agree, ↑ / ↓ ours is higher / lower than the reference by more than the spread explains
 > ([the rules](method.md#how-a-cell-is-compared)). *Bootstrapped* runs (the default) bootstrap an episode cut at its
 > time limit from V(final observation); *as the study ran* (`--no-truncation-bootstrap`) ends it there. A Welch
-> interval is of a strategy's Metric II minus constant's: one that leaves out 0 tells the two apart."""
+> interval is of a strategy's Metric II minus constant's: one that leaves out 0 tells the two apart. The strategies
+> set the clipping range ε over the run's progress t/T ([the schedules](report/schedules.png)): constant, linear,
+> exponential, zshape (a Z-shaped decline) and movavg (a moving average of |r − 1|). A run's *twin* is its seed run
+> the other variant's way; a task's *threshold* is the return that counts as solved; T/2 is half a run's steps."""
 LEGEND_BLOCK = re.compile(r"<!--legend-->\n.*?\n<!--/legend-->", re.S)
 
 
