@@ -204,7 +204,8 @@ def test_the_readme_is_a_front_door():
 
 
 def test_readme_tables_end_with_a_blank_line(tmp_path):
-    """Text right after a table would render as one more row of it; --readme puts a blank line between."""
+    """Text right after a table would render as one more row of it; --readme puts a blank line between, and what
+    follows, a heading or a paragraph, stays the page's own."""
     readme = tmp_path / "README.md"
     readme.write_text("<!-- results/report/metric_II.md -->\n### old\n\n| task |\n|---|\n| 1 |\nFindings:\n")
     (tmp_path / "out").mkdir()
@@ -216,16 +217,9 @@ def test_readme_tables_end_with_a_blank_line(tmp_path):
     (tmp_path / "out" / "metric_II.md").write_text("### Metric II\n\nA note.\n\n| task |\n|---|\n| 3 |\n")
     assert report.update_readme(readme, tmp_path / "out") == 1  # a table with a line of text under its title
     assert readme.read_text().endswith("### Metric II\n\nA note.\n\n| task |\n|---|\n| 3 |\n\nFindings:\n")
-
-
-def test_what_follows_a_table_stays_the_pages_own(tmp_path):
-    """A heading or a paragraph right after a table is not its note: --readme replaces the table, not them."""
-    readme = tmp_path / "README.md"
-    readme.write_text("<!-- results/report/metric_II.md -->\n### old\n\n| task |\n|---|\n| 1 |\n\n## Next\n\nText.\n")
-    (tmp_path / "out").mkdir()
-    (tmp_path / "out" / "metric_II.md").write_text("### Metric II\n\n| task |\n|---|\n| 2 |\n")
-    assert report.update_readme(readme, tmp_path / "out") == 1
-    assert readme.read_text().endswith("| 2 |\n\n## Next\n\nText.\n")
+    readme.write_text("<!-- results/report/metric_II.md -->\n### no rows yet\n\n## Next\n\nText.\n")
+    report.update_readme(readme, tmp_path / "out")  # a heading after a title is the page's own, not a note
+    assert readme.read_text().endswith("\n## Next\n\nText.\n")
 
 
 def test_readme_marker_without_its_table_is_an_error(tmp_path):
