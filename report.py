@@ -86,7 +86,7 @@ import time
 from pathlib import Path
 
 from reporting import words
-from reporting.figures import learning_curves, objective_figure, schedule_figure
+from reporting.figures import forest_figure, learning_curves, objective_figure, schedule_figure
 from reporting.finished import (
     FinishedRun,
     Reference,
@@ -248,7 +248,9 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
         schedule_figure(out / f"schedules{suffix}.png", variant_runs, title)
     if references and variants[0].suffix == "":
         sections.insert(0, headline_table(variants, out))
-    sections += mujoco_study_table(variants, out) + robot_improvement_tables(variants, out)
+    robot_sections, robot_estimates = robot_improvement_tables(variants, out)
+    sections += mujoco_study_table(variants, out) + robot_sections
+    forest_figures(variants, robot_estimates.get("mujoco_study"), out)
     sections += gait_table(runs, out) + backend_table(runs, out)
     sections += published_table(runs, out)
     sections += twins_table(runs, out)
@@ -259,6 +261,18 @@ def write_report(runs: list[FinishedRun], problems: list[str], references: list[
     figure_section = "\n".join(["## Figures", "", *(f"- [{name}]({name})" for name in drawn)])
     (out / "report.md").write_text("\n\n".join([f"# Report on {args.runs_dir.resolve().name}", f"{len(runs)} "
                                                 "finished runs.", *sections, problem_section, figure_section]) + "\n")
+
+
+def forest_figures(variants: list[Variant], mujoco_study: dict | None, out: Path) -> None:
+    """improvement_forest.png of each variant: P(improves) per task group, then over all the study's tasks, then,
+    for the default variant, over the MuJoCo robots at their studies' settings (beyond the study, so after "all")."""
+    for variant in variants:
+        forest = dict(variant.forest)
+        if variant.suffix == "" and mujoco_study is not None:
+            forest["MuJoCo robots, beyond the study"] = mujoco_study
+        if len(forest) > 1:  # one set alone is improvement.png
+            forest_figure(out / f"improvement_forest{variant.suffix}.png", forest,
+                          f"Does a strategy beat constant? By task group, then over all;\n{variant.title}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -36,14 +36,15 @@ def study_cells(variants: list[Variant], study: dict[str, str]) -> tuple[dict, l
     return cells, schedules
 
 
-def robot_improvement_tables(variants: list[Variant], out: Path) -> list[str]:
-    sections = []
+def robot_improvement_tables(variants: list[Variant], out: Path) -> tuple[list[str], dict]:
+    """The tables, and each study's estimates by its name (for the forest plot)."""
+    sections, by_study = [], {}
     for name, study in ROBOT_STUDIES.items():
         if (found := study_cells(variants, study)) is None:
             continue
         cells, schedules = found
         tasks = list(study)
-        estimates = probability_of_improvement(cells, tasks, schedules)
+        estimates = by_study[name] = probability_of_improvement(cells, tasks, schedules)
         header, rows = IMPROVEMENT_HEADER, improvement_rows(estimates)
         with open(out / f"improvement_{name}.csv", "w", newline="") as file:
             csv.writer(file).writerows([header, *rows])
@@ -55,7 +56,7 @@ def robot_improvement_tables(variants: list[Variant], out: Path) -> list[str]:
                                        "variant, time limits bootstrapped), with 95% stratified bootstrap CIs"))
         improvement_figure(out / f"improvement_{name}.png", estimates, tasks,
                            "each at its study's settings, time limits bootstrapped")
-    return sections
+    return sections, by_study
 
 
 def mujoco_study_table(variants: list[Variant], out: Path) -> list[str]:

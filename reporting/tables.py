@@ -15,7 +15,7 @@ import gymnasium as gym
 import numpy as np
 from scipy import stats
 
-from reporting.figures import forest_figure, improvement_figure
+from reporting.figures import improvement_figure
 from reporting.finished import (
     BASELINE,
     GAITS,
@@ -64,6 +64,7 @@ class Variant:
     cells: dict = field(init=False)  # metric label → (task, strategy) → the metric of each seed
     cell_seeds: dict = field(init=False)  # (task, strategy) → its seeds, in order
     seeds: frozenset[int] = field(init=False)  # the grid's (finished.grid_seeds)
+    forest: dict = field(init=False, default_factory=dict)  # P(improves) per set of tasks (improvement_tables)
 
     def __post_init__(self):
         self.cells = {label: per_cell(self.runs, metric) for label, metric in METRICS.items()}
@@ -348,17 +349,15 @@ def improvement_tables(variant: Variant) -> list[str]:
     for name, subset in sets.items():
         if not subset or (name and subset == tasks):
             continue
-        estimates = forest[name.lstrip("_") or f"all {len(subset)} tasks"] = probability_of_improvement(
+        estimates = forest[name.lstrip("_") or f"all {len(subset)} study tasks"] = probability_of_improvement(
             cells, subset, variant.schedules)
         sections.append(variant.write(f"improvement{name}", IMPROVEMENT_HEADER, improvement_rows(estimates),
                                       f"Probability that a run of the strategy has a higher Metric II than a run of "
                                       f"{BASELINE} on the same task", f"rliable's, the mean over {', '.join(subset)}, "
                                       "with 95% stratified bootstrap CIs"))
         improvement_figure(variant.out / f"improvement{name}{variant.suffix}.png", estimates, subset, variant.title)
-    forest = {name: forest[name] for name in sorted(forest, key=lambda name: name.startswith("all"))}  # all last
-    if len(forest) > 1:  # groups beside all the tasks (one set alone is improvement.png)
-        forest_figure(variant.out / f"improvement_forest{variant.suffix}.png", forest,
-                      f"Does a strategy beat constant? By task group, then over all;\n{variant.title}")
+    # the forest plot's bands (report.py draws it): each group's, then all the tasks'
+    variant.forest = {name: forest[name] for name in sorted(forest, key=lambda name: name.startswith("all"))}
     return sections
 
 

@@ -584,7 +584,7 @@ def test_envpool_runs_are_checked_against_the_same_seeds_on_gymnasium(tmp_path):
     assert len(rows) == 4  # the EnvPool seeds without a gymnasium twin are left out
 
 
-def test_the_mujoco_study_is_compared_across_the_settings_its_robots_run_at(tmp_path):
+def test_the_mujoco_study_is_compared_across_the_settings_its_robots_run_at(tmp_path, figures):
     """Hopper-v5 runs at CleanRL's settings and the other robots at the Zoo's: the MuJoCo study's probability of
     improvement pools them; the study's own table leaves the robots that extend it out."""
     for (env_id, config), (rank, schedule), seed in itertools.product(
@@ -600,6 +600,9 @@ def test_the_mujoco_study_is_compared_across_the_settings_its_robots_run_at(tmp_
     # every strategy's runs beat every run of constant (rank 0) on every task
     assert [row[:2] for row in read_csv(out / "improvement_mujoco_study.csv")[1:]] == [
         [schedule, "1.00"] for schedule in SCHEDULES if schedule != "constant"]
+    # the forest plot: the study's tasks (CartPole alone here), then the MuJoCo robots' band after it
+    strategies = [schedule for schedule in SCHEDULES if schedule != "constant"]
+    assert figures["improvement_forest.png"][0]["y"] == strategies * 2
 
 
 def test_the_mujoco_study_table_sets_each_strategy_beside_constant_at_its_robots_settings(tmp_path):
