@@ -16,6 +16,7 @@ committed pages is what the data say, so a word flipped by hand ("below" for "ab
     held     of a leave-one-out table's rows (cells "P [low, high]" per strategy), in how many every strategy's
              interval lies below even odds: "N of M" (a kind of the rows together, not of each)
     agree    of a row's marked cells (ours · the reference's, then ≈, ↑ or ↓), how many agree: "N of M"
+    higher   of the same cells, how many have ours higher (↑): "N of M"; lower, ours lower (↓)
 """
 
 from __future__ import annotations
@@ -54,9 +55,10 @@ def told_apart(low: float, high: float) -> str:
     return "not told apart" if low <= 0 <= high else "told apart"
 
 
-def agreeing(marks: list[str]) -> str:
-    """How many of a row's marks say ≈ (ours agrees with the reference), of all of them."""
-    return f"{sum(mark == '≈' for mark in marks)} of {len(marks)}"
+def agreeing(marks: list[str], mark: str = "≈") -> str:
+    """How many of a row's marks are `mark` (≈: ours agrees with the reference; ↑ / ↓: ours is higher / lower), of
+    all of them."""
+    return f"{sum(each == mark for each in marks)} of {len(marks)}"
 
 
 def interval(cells: dict[str, str]) -> tuple[float, float]:
@@ -75,6 +77,8 @@ KINDS: dict[str, Callable[[dict[str, str]], str]] = {
     "rules": lambda cells: ruled_out(*interval(cells)),
     "apart": lambda cells: told_apart(*interval(cells)),
     "agree": lambda cells: agreeing(row_marks(cells)),
+    "higher": lambda cells: agreeing(row_marks(cells), "↑"),
+    "lower": lambda cells: agreeing(row_marks(cells), "↓"),
 }
 
 def all_below(cells: dict[str, str]) -> bool:
