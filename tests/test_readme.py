@@ -246,8 +246,8 @@ def test_the_words_of_a_judgement_are_computed_from_the_interval():
     assert [words.told_apart(*ci) for ci in ((-3.0, -0.1), (-1.0, 2.0), (0.0, 4.0), (0.2, 4.0))] == [
         "told apart", "not told apart", "not told apart", "told apart"]
     assert words.agreeing(["≈", "↑", "≈", "↓", "≈"]) == "3 of 5"
-    assert [words.KINDS[kind]({"task": "A-v1", "constant": "1.0 · 2.0 ↓", "linear": "3.0 · 2.0 ↑", "zshape": "2.0 · 2.0 ↓"})
-            for kind in ("agree", "higher", "lower")] == ["0 of 3", "1 of 3", "2 of 3"]
+    row = {"task": "A-v1", "constant": "1.0 · 2.0 ↓", "linear": "3.0 · 2.0 ↑", "zshape": "2.0 · 2.0 ↓"}
+    assert [words.KINDS[kind](row) for kind in ("agree", "higher", "lower")] == ["0 of 3", "1 of 3", "2 of 3"]
 
 
 def test_a_judgement_is_its_rows_word_and_rows_that_disagree_are_an_error(tmp_path):
