@@ -6,9 +6,17 @@
 
 On the MLP tasks a single run spends most of its time in per-operation overhead, not arithmetic: a Pendulum
 gradient step on the 64×64 networks costs about a millisecond, its matrix products a few microseconds of that. A
-population stacks its members' parameters (torch.func.stack_module_state) and runs the lecture's own functions on
-them with torch.func.vmap: ppo_clip.ActorCritic through functional_call for the rollout's inference, and
+population stacks its members' parameters (stacked.py) and runs the lecture's own functions on them with
+torch.func.vmap: ppo_clip.ActorCritic through functional_call for the rollout's inference, and
 ppo_clip.minibatch_loss for the update, so that one batched operation does the work of N.
+
+It trains through the lecture's own loop, ppo_clip.training_loop, with its rollout, GAE, update and Adam: what it
+passes differs from a single run's only where a population must. Its members' envs are one vector env
+(MemberEnvs, which keeps each member's episodes), its stacked agent is the agent (stacked.StackedPolicy), the
+members' strategies one schedule (MemberSchedules) and their runs one run (MemberRuns, which checkpoints all at
+once); the update's hooks are its minibatches (MemberMinibatches: a member axis, a permutation per member from the
+member's own stream), its loss (stacked.MemberLoss: minibatch_loss vmapped) and its gradient clip (one norm per
+member). Members share --clip-feed, as the loop reads one statistic for movavg's window.
 
 Each member is a run (runs.Run): its own directory with config.json, episodes.csv, updates.csv, summary.json,
 eval.json, TensorBoard logs and a checkpoint.pt that --eval-only reads as any run's. Each member's randomness is its
@@ -38,29 +46,23 @@ import dataclasses
 import functools
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn as nn
-from torch.func import functional_call, stack_module_state, vmap
 
 import configuration
 import envs
 import ppo_clip
 import runs
 import schedules
+import stacked
 import tasks
 from configuration import UsageError
 
-# The gradients' views (StackedAgent) have the strides of the parameters they belong to, which is what the update
-# wants; autograd warns that a non-dense parameter's gradient "may impair performance" all the same.
-warnings.filterwarnings("ignore", message="grad and param do not obey the gradient layout contract")
-
 # The settings in which members may differ: the seed and the strategy, with each strategy's own parameters.
 MEMBER_SETTINGS = ("seed", "clip_schedule", "clip_init", "clip_end", "clip_alpha", "clip_window", "clip_lower",
-                   "clip_upper", "clip_feed")
+                   "clip_upper")
 
 
 @dataclasses.dataclass
@@ -79,133 +81,30 @@ class Member:
     next_obs: torch.Tensor | None = None
 
 
-# Each member's parameters are one row of a flat (N, L) tensor, L a multiple of FLAT_ALIGN. CPU kernels run
-# vectors of 8-16 floats, unrolled, and the elements of a short remainder another way (fused Adam rounds them
-# differently): with rows of such a length, a member's elements sit at the same vector lanes whatever N is, and none
-# is ever in a remainder, so its arithmetic is the same in any population.
-FLAT_ALIGN = 256
-
-
-class PolicyStep(nn.Module):
-    """What the rollout needs of one member's ActorCritic at a step, as tensors (what vmap returns): π(·|s) as the
-    tensors of its distribution, gSDE's noise z·W (drawn inside the call, where the member's noise matrices are
-    the module's), and V(s)."""
-
-    def __init__(self, agent: ppo_clip.ActorCritic):
-        super().__init__()
-        self.agent = agent
-
-    def forward(self, obs):
-        dist, values = self.agent(obs)
-        tensors = {name: value for name, value in vars(dist).items() if isinstance(value, torch.Tensor)}
-        noise = dist.noise() if getattr(dist, "noise", None) is not None else torch.zeros(())
-        return tensors, noise, values
-
-
-class StackedAgent:
-    """N ActorCritics as one flat parameter tensor, called through the lecture's ActorCritic (vmapped
-    functional_call over views of it shaped as each parameter, stacked)."""
-
-    def __init__(self, agents: list[ppo_clip.ActorCritic]):
-        self.template = copy.deepcopy(agents[0]).to("meta")
-        params, self.buffers = stack_module_state(agents)
-        self.layout, offset = {}, 0  # name → (first column, shape)
-        for name, tensor in params.items():
-            self.layout[name] = (offset, tensor.shape[1:])
-            offset += tensor[0].numel()
-        self.flat = torch.zeros(len(agents), -(-offset // FLAT_ALIGN) * FLAT_ALIGN, device=params[name].device)
-        with torch.no_grad():
-            for name, tensor in params.items():
-                self.param_view(self.flat, name).copy_(tensor)
-        # The parameters autograd sees are views of the flat tensor, their gradients views of one flat gradient that
-        # backward accumulates into in place: one Adam step and one norm per row then cover them all. (A graph that
-        # sliced a flat leaf would zero-fill a gradient of the flat tensor's size for every parameter.)
-        self.flat.grad = torch.zeros_like(self.flat)
-        self.leaves = {}
-        for name in self.layout:
-            self.leaves[name] = self.param_view(self.flat, name).requires_grad_()
-            self.leaves[name].grad = self.param_view(self.flat.grad, name)
-        self.gsde = isinstance(agents[0].action_head, ppo_clip.GSDEHead)
-        self.policy_step = PolicyStep(self.template)
-        self.forward = vmap(self.member_forward)
-
-    def param_view(self, flat: torch.Tensor, name: str) -> torch.Tensor:
-        """Parameter `name` of every member (or of one, for a 1-d row), a view into `flat` (parameters, gradients
-        or Adam's moments)."""
-        first, shape = self.layout[name]
-        return flat[..., first:first + shape.numel()].view(*flat.shape[:-1], *shape)
-
-    @property
-    def params(self) -> dict[str, torch.Tensor]:
-        return self.leaves
-
-    def member_forward(self, params, buffers, obs):
-        """One member's π(·|s) as its tensors (vmap returns tensors), its gSDE noise z·W, and V(s)."""
-        return functional_call(self.policy_step, (params, buffers), (obs,))
-
-    def __call__(self, obs: torch.Tensor, distribution_class):
-        """The members' distributions (one object over stacked tensors) and values, obs of shape (N, envs, ...)."""
-        params = {f"agent.{name}": value for name, value in self.params.items()}
-        buffers = {f"agent.{name}": value for name, value in self.buffers.items()}
-        tensors, noise, values = self.forward(params, buffers, obs)
-        dist = distribution_class.__new__(distribution_class)
-        vars(dist).update(tensors)
-        if issubclass(distribution_class, ppo_clip.DiagGaussian):
-            dist.noise = (lambda: noise) if self.gsde else None
-        return dist, values
-
-    @staticmethod
-    def member_distribution(dist, i: int):
-        """Member i's distribution (the lecture's object, over its slice of the stacked tensors)."""
-        member = type(dist).__new__(type(dist))
-        vars(member).update({name: value[i] if isinstance(value, torch.Tensor) else value
-                             for name, value in vars(dist).items()})
-        return member
-
-    def member_loss(self, params, buffers, obs, actions, old_logprobs, advantages, returns, clip_range, vf_coef,
-                    ent_coef):
-        """ppo_clip.minibatch_loss of one member (vmapped over the population by Population.loss)."""
-        def agent(member_obs):
-            return functional_call(self.template, (params, buffers), (member_obs,))
-
-        return ppo_clip.minibatch_loss(agent, obs, actions, old_logprobs, advantages, returns, clip_range, vf_coef,
-                                       ent_coef)
-
-    def copy_to(self, agents: list[ppo_clip.ActorCritic]) -> None:
-        with torch.no_grad():
-            for i, agent in enumerate(agents):
-                for name, tensor in agent.named_parameters():
-                    tensor.copy_(self.param_view(self.flat[i], name))
-
-
-def clip_grad_norms_(flat: torch.Tensor, max_norm: float) -> torch.Tensor:
-    """nn.utils.clip_grad_norm_ of each member apart (a row of the flat parameters): its gradients scaled by
-    min(1, max_norm / (‖g‖ + 1e-6)), ‖g‖ the 2-norm of the member's gradients. Returns the members' norms."""
-    norms = flat.grad.norm(dim=1)
-    flat.grad.mul_((max_norm / (norms + 1e-6)).clamp(max=1.0).unsqueeze(1))
-    return norms
-
-
-class StackedStatistics(ppo_clip.UpdateStatistics):
-    """ppo_clip.UpdateStatistics of N members at once: its tensors with a leading member axis, so that a minibatch's
+class StackedStatistics(runs.UpdateStatistics):
+    """runs.UpdateStatistics of N members at once: its tensors with a leading member axis, so that a minibatch's
     statistics are stored in a few operations for the population, not a few for each member."""
 
     def __init__(self, members: int, epochs: int, batch_size: int, minibatch_size: int, device):
-        super().__init__(epochs, batch_size, minibatch_size, device)
+        super().__init__(epochs, batch_size, minibatch_size, device, ppo_clip.LOGGED)
         self.ratios = torch.empty(members, *self.ratios.shape, device=device)
         self.log_ratios = torch.empty_like(self.ratios)
         self.logged = torch.empty(members, *self.logged.shape, device=device)
 
     def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
         self.ratios[:, epoch, part], self.log_ratios[:, epoch, part] = ratio.detach(), log_ratio.detach()
-        self.logged[:, self.minibatches] = torch.stack([logged[name] for name in ppo_clip.LOGGED], dim=1)
+        self.logged[:, self.minibatches] = torch.stack([logged[name] for name in self.names], dim=1)
         self.minibatches += 1
 
-    def member_summary(self, i: int, clip_range: float, continuous: bool) -> dict:
-        """Member i's UpdateStatistics.summary, over its row of each tensor."""
-        member = copy.copy(self)
-        member.ratios, member.log_ratios, member.logged = self.ratios[i], self.log_ratios[i], self.logged[i]
-        return ppo_clip.UpdateStatistics.summary(member, clip_range, continuous)
+    def summary(self, clip_range: list, continuous: bool) -> dict:
+        """Each tag's values, one per member: member i's UpdateStatistics.summary over its row of each tensor (with
+        its ε_t as the loss saw it, in float32)."""
+        clip_ranges, summaries = torch.tensor(clip_range), []
+        for i in range(len(self.ratios)):
+            member = copy.copy(self)
+            member.ratios, member.log_ratios, member.logged = self.ratios[i], self.log_ratios[i], self.logged[i]
+            summaries.append(runs.UpdateStatistics.summary(member, float(clip_ranges[i]), continuous))
+        return {tag: [summary[tag] for summary in summaries] for tag in summaries[0]}
 
 
 def member_columns(tensor: torch.Tensor, members: int) -> torch.Tensor:
@@ -214,190 +113,177 @@ def member_columns(tensor: torch.Tensor, members: int) -> torch.Tensor:
     return tensor.view(steps, members, columns // members, *tensor.shape[2:]).movedim(1, 0).flatten(1, 2)
 
 
-class Population:
-    """The members of one population while they train: one stacked agent, one Adam, one rollout buffer whose env
-    columns are the members' envs side by side (member i: columns i·num_envs to (i+1)·num_envs − 1)."""
+class MemberMinibatches(ppo_clip.Minibatches):
+    """ppo_clip.Minibatches of N members: each sample tensor (N, batch, ...), each member's samples in its single
+    run's order, shuffled by a permutation of its own (drawn from its own stream) and cut as its single run's."""
 
-    def __init__(self, members: list[Member], device: torch.device):
-        self.members, self.device = members, device
-        self.args = args = members[0].args
-        self.stacked = StackedAgent([member.agent for member in members])
-        self.optimizer = torch.optim.Adam([self.stacked.flat], lr=args.learning_rate, eps=1e-5, fused=True)
+    def __init__(self, buffer, advantages, returns, minibatch_size: int, generators: list[torch.Generator]):
+        n = self.members = len(generators)
+        self.generators = generators
+        self.samples = [member_columns(tensor, n) for tensor in (buffer.obs, buffer.actions, buffer.logprobs,
+                                                                 advantages, returns)]
+        self.values, self.returns = member_columns(buffer.values, n), self.samples[4]
+        self.batch_size, self.minibatch_size = self.samples[0].shape[1], minibatch_size
+        self.rows = torch.arange(n, device=self.values.device).unsqueeze(1)
+
+    def shuffle(self) -> None:
+        permutations = torch.stack([torch.randperm(self.batch_size, generator=generator, device=self.values.device)
+                                    for generator in self.generators])
+        self.shuffled = [tensor[self.rows, permutations] for tensor in self.samples]
+
+    def __iter__(self):
+        for part, _ in super().__iter__():
+            yield part, [tensor[:, part] for tensor in self.shuffled]
+
+    def statistics(self, epochs: int) -> StackedStatistics:
+        return StackedStatistics(self.members, epochs, self.batch_size, self.minibatch_size, self.values.device)
+
+    def explained_variance(self) -> list[float]:
+        return [runs.explained_variance(values, returns) for values, returns in zip(self.values, self.returns,
+                                                                                    strict=True)]
+
+
+class MemberEnvs:
+    """The members' vector envs as one of N·num_envs envs, for collect_rollout: member i's actions go to its own
+    envs (one member after another, or all at once with --vector-env async: each member's envs in worker processes
+    of their own, stepped from threads that wait on the workers' pipes without holding the GIL). Each member counts
+    its own steps, so that its episodes are kept here with its own global step (collect_rollout gets none)."""
+
+    def __init__(self, members: list[Member], global_step: int):
+        self.members, self.global_step = members, global_step
+        self.envs_per_member = members[0].args.num_envs
+        self.single_action_space = members[0].vec_env.single_action_space
+        self.threads = (concurrent.futures.ThreadPoolExecutor(len(members))
+                        if members[0].args.vector_env == "async" else None)
+        self.episodes, self.truncated = [[] for _ in members], np.array([], dtype=int)
+
+    def step(self, actions: np.ndarray):
+        e = self.envs_per_member
+        steps = [functools.partial(member.vec_env.step, actions[i * e:(i + 1) * e])
+                 for i, member in enumerate(self.members)]
+        stepped = [step() for step in steps] if self.threads is None else list(self.threads.map(lambda f: f(), steps))
+        self.global_step += e
+        final_obs = np.empty(len(actions), dtype=object)
+        for i, (_, _, _, _, infos) in enumerate(stepped):
+            if "final_obs" in infos:
+                final_obs[i * e:(i + 1) * e] = infos["final_obs"]
+            self.episodes[i] += [(self.global_step, ret, length) for _, ret, length in envs.finished_episodes(infos)]
+        obs, rewards, terminations, truncations = (np.concatenate([each[k] for each in stepped]) for k in range(4))
+        self.truncated = np.flatnonzero(truncations & ~terminations)  # the rows of StackedPolicy.value's final obs
+        return obs, rewards, terminations, truncations, {"final_obs": final_obs}
+
+    def take_episodes(self) -> list[list]:
+        episodes, self.episodes = self.episodes, [[] for _ in self.members]
+        return episodes
+
+    def close(self) -> None:
+        if self.threads is not None:
+            self.threads.shutdown()
+
+
+class MemberSchedules:
+    """The members' ε_t strategies as one for training_loop: a list of ε_t, one per member, and movavg's feed of
+    each. (The members share --clip-feed: the loop reads the one statistic it names for all.)"""
+
+    def __init__(self, members: list[Member]):
+        self.schedules = [member.schedule for member in members]
+
+    def value(self, global_step: int, total_timesteps: int) -> list[float]:
+        return [schedule.value(global_step, total_timesteps) for schedule in self.schedules]
+
+    def observe(self, values: list[float]) -> None:
+        for schedule, value in zip(self.schedules, values, strict=True):
+            schedule.observe(value)
+
+
+class MemberRuns:
+    """The members' runs.Run as one for training_loop: each logs its own episodes and statistics; all are
+    checkpointed together, every --checkpoint-interval seconds, at the same step, with their weights and their rows
+    of the stacked Adam's state copied back to each member's own agent and Adam (the checkpoints hold those)."""
+
+    def __init__(self, members: list[Member], policy: stacked.StackedPolicy, optimizer, member_envs: MemberEnvs):
+        self.members, self.policy, self.optimizer, self.envs = members, policy, optimizer, member_envs
+        self.last_save = time.time()
         self.load_optimizer_states()
-        space = members[0].vec_env
-        self.buffer = ppo_clip.RolloutBuffer(args.num_steps, len(members) * args.num_envs,
-                                             space.single_observation_space, space.single_action_space, device)
-        with torch.no_grad():
-            probe = members[0].agent(envs.obs_to_tensor(space.single_observation_space.sample()[None], device))[0]
-        self.distribution_class = type(probe)
-        # --vector-env async: each member's envs in worker processes of their own (its single run's AsyncVectorEnv),
-        # all members' stepped at once from threads, which wait on the workers' pipes without holding the GIL
-        self.step_threads = (concurrent.futures.ThreadPoolExecutor(len(members)) if args.vector_env == "async"
-                             else None)
-        self.loss = vmap(self.stacked.member_loss, in_dims=(0,) * 8 + (None, None))
-        if args.compile:  # the vmapped loss compiled for its fixed shapes; ε_t is a tensor input, not a constant
-            self.loss = torch.compile(self.loss, dynamic=False)
-
-    # ---- Adam's state, stacked from and copied to each member's own Adam (the checkpoints hold those) ----
 
     def load_optimizer_states(self) -> None:
         """The stacked Adam's state from the members' Adams (a resumed run's, from its checkpoint)."""
-        states = [dict(zip(self.stacked.layout, member.optimizer.state_dict()["state"].values(), strict=True))
+        states = [dict(zip(self.policy.layout, member.optimizer.state_dict()["state"].values(), strict=True))
                   for member in self.members if member.optimizer.state]
         if not states:
             return
-        flat = self.stacked.flat
+        flat = self.policy.flat
         stacked = {"step": next(iter(states[0].values()))["step"].clone()}
         for key in ("exp_avg", "exp_avg_sq"):
             stacked[key] = torch.zeros_like(flat)
-            for name in self.stacked.layout:
-                self.stacked.param_view(stacked[key], name).copy_(torch.stack([state[name][key] for state in states]))
+            for name in self.policy.layout:
+                self.policy.param_view(stacked[key], name).copy_(torch.stack([state[name][key] for state in states]))
         self.optimizer.state[flat] = stacked
 
     def store_optimizer_states(self) -> None:
         """Each member's agent given its weights, and its Adam its row of the stacked Adam's state."""
-        self.stacked.copy_to([member.agent for member in self.members])
-        state = self.optimizer.state.get(self.stacked.flat)
+        self.policy.copy_to([member.agent for member in self.members])
+        state = self.optimizer.state.get(self.policy.flat)
         if not state:
             return
         for i, member in enumerate(self.members):
             for name, param in member.agent.named_parameters():
                 member.optimizer.state[param] = {
                     "step": state["step"].clone(),
-                    **{key: self.stacked.param_view(state[key][i], name).clone() for key in ("exp_avg", "exp_avg_sq")}}
+                    **{key: self.policy.param_view(state[key][i], name).clone() for key in ("exp_avg", "exp_avg_sq")}}
 
-    # ---- rollout ----
+    def log(self, global_step: int, episodes: list, clip_range: list, learning_rate: float, stats: dict) -> None:
+        for i, (member, member_episodes) in enumerate(zip(self.members, self.envs.take_episodes(), strict=True)):
+            member.run.log(global_step, member_episodes, clip_range[i], learning_rate,
+                           {tag: values[i] for tag, values in stats.items()})
 
-    def reset_noise(self) -> None:
-        """gSDE: new exploration matrices, each member's from its own generator."""
-        log_std, envs_per_member = self.stacked.params["action_head.log_std"], self.args.num_envs
-        self.stacked.buffers["action_head.exploration_matrices"] = torch.stack([
-            ppo_clip.GSDEHead.draw_exploration_matrices(log_std[i], envs_per_member, member.generator)
-            for i, member in enumerate(self.members)])
+    @property
+    def stop_requested(self) -> bool:  # Ctrl-C or SIGTERM: every member stops, checkpointed
+        return any(member.run.stop_requested for member in self.members)
 
-    def collect_rollout(self) -> list[list]:
-        """collect_rollout of every member at once (ppo_clip.collect_rollout, section 3, over N vector envs): fills
-        self.buffer and returns each member's finished episodes."""
-        args, buffer, members = self.args, self.buffer, self.members
-        episodes = [[] for _ in members]
-        buffer.final_values.zero_()
-        next_obs = torch.stack([member.next_obs for member in members])
-        for step in range(args.num_steps):
-            if self.stacked.gsde and (step == 0 or (args.sde_sample_freq > 0 and step % args.sde_sample_freq == 0)):
-                self.reset_noise()
-            with torch.inference_mode():
-                dist, values = self.stacked(next_obs, self.distribution_class)
-                if self.stacked.gsde:  # a = μ(s) + z·W, W drawn at reset_noise: nothing more to draw
-                    actions = dist.sample()
-                else:  # each member's draw from its own stream
-                    actions = torch.stack([self.stacked.member_distribution(dist, i).sample(member.generator)
-                                           for i, member in enumerate(members)])
-                buffer.obs[step] = next_obs.flatten(0, 1)
-                buffer.actions[step] = actions.flatten(0, 1)
-                buffer.logprobs[step] = dist.log_prob(actions).flatten()
-                buffer.values[step] = values.flatten()
-            final_obs, truncated_columns = next_obs.clone(), []
-            member_actions = envs.env_actions(actions, members[0].vec_env.single_action_space)
-            observations, rewards, dones = [], [], []  # each member's, made tensors once for the population
-            for i, (member, stepped) in enumerate(zip(members, self.step_envs(member_actions), strict=True)):
-                member.global_step += args.num_envs
-                obs, member_rewards, terminations, truncations, infos = stepped
-                observations.append(obs)
-                rewards.append(member_rewards)
-                dones.append(terminations | truncations)
-                truncated = np.flatnonzero(truncations & ~terminations)  # a termination wins when both are set
-                if args.truncation_bootstrap and len(truncated):
-                    final_obs[i, truncated] = envs.obs_to_tensor(np.stack(infos["final_obs"][truncated]), self.device)
-                    truncated_columns += list(i * args.num_envs + truncated)
-                episodes[i] += [(member.global_step, ret, length) for _, ret, length in envs.finished_episodes(infos)]
-            buffer.rewards[step] = torch.as_tensor(np.concatenate(rewards), dtype=torch.float32, device=self.device)
-            buffer.dones[step] = torch.as_tensor(np.concatenate(dones), dtype=torch.float32, device=self.device)
-            next_obs = envs.obs_to_tensor(np.stack(observations), self.device)
-            if truncated_columns:  # V(final obs) of the truncated episodes, for their bootstrap
-                with torch.inference_mode():
-                    final_values = self.stacked(final_obs, self.distribution_class)[1].flatten()
-                buffer.final_values[step, truncated_columns] = final_values[truncated_columns]
-        with torch.inference_mode():
-            buffer.last_values[:] = self.stacked(next_obs, self.distribution_class)[1].flatten()
-        for i, member in enumerate(members):
-            member.next_obs = next_obs[i]
-        return episodes
+    def checkpoint_if_due(self, global_step: int, iteration: int, next_obs: torch.Tensor) -> None:
+        if time.time() - self.last_save >= self.members[0].args.checkpoint_interval:
+            self.save(global_step, iteration, next_obs, finished=False)
+            self.last_save = time.time()
 
-    def step_envs(self, member_actions) -> list[tuple]:
-        """Each member's vector env stepped with its actions: one after another, or at once (--vector-env async)."""
-        steps = [functools.partial(member.vec_env.step, member_actions[i]) for i, member in enumerate(self.members)]
-        if self.step_threads is None:
-            return [step() for step in steps]
-        return list(self.step_threads.map(lambda step: step(), steps))
-
-    # ---- update ----
-
-    def update(self, advantages, returns, clip_ranges: torch.Tensor) -> list[dict]:
-        """ppo_clip.ppo_update of every member at once: K epochs over each member's own shuffled minibatches of size
-        M, one step of the vmapped minibatch_loss each, each member's gradients clipped to its own norm. Returns each
-        member's statistics (ppo_clip.UpdateStatistics.summary)."""
-        args, buffer, n = self.args, self.buffer, len(self.members)
-        samples = [member_columns(tensor, n) for tensor in (buffer.obs, buffer.actions, buffer.logprobs,
-                                                            advantages, returns)]
-        batch_size, minibatch_size = samples[0].shape[1], args.minibatch_size
-        statistics = StackedStatistics(n, args.update_epochs, batch_size, minibatch_size, self.device)
-        rows = torch.arange(n, device=self.device).unsqueeze(1)
-        for epoch in range(args.update_epochs):
-            permutations = torch.stack([torch.randperm(batch_size, generator=member.generator, device=self.device)
-                                        for member in self.members])
-            shuffled = [tensor[rows, permutations] for tensor in samples]
-            for minibatch in range(batch_size // minibatch_size):
-                part = slice(minibatch * minibatch_size, (minibatch + 1) * minibatch_size)
-                loss, ratio, log_ratio, logged = self.loss(self.stacked.params, self.stacked.buffers,
-                                                           *(tensor[:, part] for tensor in shuffled), clip_ranges,
-                                                           args.vf_coef, args.ent_coef)
-                self.optimizer.zero_grad(set_to_none=False)  # flat.grad stays the buffer the leaves' views share
-                loss.sum().backward()  # member i's loss depends on its own parameters only: its own gradients
-                clip_grad_norms_(self.stacked.flat, args.max_grad_norm)
-                self.optimizer.step()
-                statistics.add(epoch, part, ratio, log_ratio, logged)
-        continuous = self.distribution_class is ppo_clip.DiagGaussian
-        return [statistics.member_summary(i, float(clip_ranges[i]), continuous) for i in range(n)]
-
-    # ---- the training loop ----
-
-    def train(self) -> list[dict]:
-        """ppo_clip.train for every member at once; returns each member's final checkpoint."""
-        args, members, n = self.args, self.members, len(self.members)
-        batch_size = args.num_envs * args.num_steps
-        num_iterations = -(-args.total_timesteps // batch_size)
-        iteration = members[0].run.iteration
-        last_save = time.time()
-        while iteration < num_iterations:
-            iteration += 1
-            episodes = self.collect_rollout()
-            global_step = members[0].global_step
-            clip_ranges = [member.schedule.value(global_step, args.total_timesteps) for member in members]
-            learning_rate = ppo_clip.learning_rate_at(args, global_step)
-            for group in self.optimizer.param_groups:
-                group["lr"] = learning_rate
-            advantages, returns = ppo_clip.compute_gae(self.buffer.rewards, self.buffer.values,
-                                                       ppo_clip.bootstrap_values(self.buffer), self.buffer.dones,
-                                                       args.gamma, args.gae_lambda)
-            stats = self.update(advantages, returns, torch.tensor(clip_ranges, device=self.device))
-            values = member_columns(self.buffer.values, n)
-            targets = member_columns(returns, n)
-            for i, member in enumerate(members):
-                member.schedule.observe(stats[i][ppo_clip.CLIP_FEEDS[member.args.clip_feed]])
-                stats[i]["losses/explained_variance"] = runs.explained_variance(values[i], targets[i])
-                member.run.log(global_step, episodes[i], clip_ranges[i], learning_rate, stats[i])
-            if any(member.run.stop_requested for member in members):  # Ctrl-C or SIGTERM: stop, checkpointed
-                break
-            if iteration < num_iterations and time.time() - last_save >= args.checkpoint_interval:
-                self.save(iteration, finished=False)
-                last_save = time.time()
-        return self.save(iteration, finished=iteration >= num_iterations, final=True)
-
-    def save(self, iteration: int, finished: bool, final: bool = False) -> list[dict]:
+    def save(self, global_step: int, iteration: int, next_obs: torch.Tensor, finished: bool,
+             final: bool = False) -> list[dict]:
         """Every member's checkpoint (its final one with summary.json when `final`), all at the same step."""
         self.store_optimizer_states()
-        return [getattr(member.run, "finish" if final else "save")(member.global_step, iteration, member.next_obs,
-                                                                   finished=finished) for member in self.members]
+        next_obs = next_obs.view(len(self.members), -1, *next_obs.shape[1:])
+        return [getattr(member.run, "finish" if final else "save")(global_step, iteration, next_obs[i],
+                                                                   finished=finished)
+                for i, member in enumerate(self.members)]
+
+    def finish(self, global_step: int, iteration: int, next_obs: torch.Tensor, finished: bool) -> list[dict]:
+        return self.save(global_step, iteration, next_obs, finished, final=True)
+
+
+class Population:
+    """The members of one population while they train, as the pieces of ppo_clip.training_loop: one stacked agent,
+    one Adam (ppo_clip.make_optimizer's, over the flat parameters), one rollout buffer whose env columns are the
+    members' envs side by side, and the members' envs, schedules and runs, each seen as one."""
+
+    def __init__(self, members: list[Member], device: torch.device):
+        self.members, self.args = members, members[0].args
+        self.policy = stacked.StackedPolicy([member.agent for member in members],
+                                            [member.generator for member in members], self.args.num_envs)
+        self.envs = self.policy.envs = MemberEnvs(members, members[0].global_step)
+        self.optimizer = ppo_clip.make_optimizer(self.policy, self.args)
+        self.runs = MemberRuns(members, self.policy, self.optimizer, self.envs)
+        space = members[0].vec_env
+        self.buffer = ppo_clip.RolloutBuffer(self.args.num_steps, len(members) * self.args.num_envs,
+                                             space.single_observation_space, space.single_action_space, device)
+        self.loss = stacked.MemberLoss(self.policy, self.args.compile)
+        self.minibatches = functools.partial(MemberMinibatches, generators=self.policy.generators)
+
+    def train(self) -> list[dict]:
+        """ppo_clip.training_loop for every member at once; returns each member's final checkpoint."""
+        start = (self.members[0].global_step, self.members[0].run.iteration,
+                 torch.cat([member.next_obs for member in self.members]))
+        return ppo_clip.training_loop(self.args, self.runs, self.envs, self.policy, self.optimizer,
+                                      MemberSchedules(self.members), self.buffer, start, self.loss,
+                                      self.minibatches, stacked.clip_member_grad_norms)
 
 
 # ==============================================================================================================
@@ -564,8 +450,7 @@ def main(argv: list[str] | None = None) -> int:
             member.run.sessions[-1].update(population=len(members),
                                            population_members=[other.run_dir.name for other in members])
         population = Population(members, device)
-        if population.step_threads is not None:
-            stack.callback(population.step_threads.shutdown)
+        stack.callback(population.envs.close)
         try:
             states = population.train()
         except KeyboardInterrupt:

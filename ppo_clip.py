@@ -15,7 +15,8 @@ The file reads top to bottom:
     6. update           K epochs of minibatch Adam on the loss
     7. train            rollout → ε_t → learning rate → GAE → update → movavg's observation → logging
 The run machinery (run directory, checkpoints, resume, Ctrl-C, evaluation) is runs.py, the flags and the order of a
-run's settings configuration.py, the tasks tasks.py, the environments and their wrappers envs.py.
+run's settings configuration.py, the tasks tasks.py, the environments and their wrappers envs.py, the action
+distributions distributions.py. population.py trains many runs at once through this file's own training_loop.
 
 Train CartPole with the study's settings (python ppo_clip.py --help lists every flag):  python ppo_clip.py
 """
@@ -37,6 +38,7 @@ import envs
 import runs
 import tasks
 from configuration import sde_sample_freq, setting
+from distributions import Categorical, DiagGaussian
 from schedules import FLOOR, SCHEDULES, clip_end_help, make_clip_schedule
 
 # ==== 1. Args ==================================================================================================
@@ -149,62 +151,6 @@ class NatureCNN(nn.Module):
         return self.linear(self.cnn(frames))
 
 
-LOG_SQRT_2PI = 0.5 * np.log(2 * np.pi)
-
-
-class Categorical:
-    """π(·|s) = softmax(logits). Not torch.distributions.Categorical: the same values from one log-softmax, without
-    its validation and lazy properties, which cost more than the arithmetic at these sizes (benchmarks/README.md)."""
-
-    def __init__(self, logits: torch.Tensor):
-        self.log_probs = torch.log_softmax(logits, dim=-1)
-
-    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        return torch.multinomial(self.log_probs.exp(), 1, True, generator=generator).squeeze(-1)
-
-    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
-        return self.log_probs.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
-
-    def entropy(self) -> torch.Tensor:
-        return -(self.log_probs.exp() * self.log_probs).sum(-1)
-
-    @property
-    def mode(self) -> torch.Tensor:
-        return self.log_probs.argmax(-1)
-
-
-class DiagGaussian:
-    """N(μ, diag(σ²)) over the action dimensions, log-prob and entropy summed over them:
-
-        log π(a|s) = Σ_j −(a_j − μ_j)² / (2σ_j²) − log σ_j − log √(2π)        H = Σ_j ½ + log √(2π) + log σ_j
-
-    written out from log σ. Not Independent(Normal(μ, σ), 1): the same values without its validation and
-    wrapping, which cost more than the arithmetic at these sizes (benchmarks/README.md; tests compare values).
-    """
-
-    def __init__(self, mean: torch.Tensor, log_std: torch.Tensor, noise=None):
-        self.mean = mean
-        self.log_std = log_std.expand_as(mean)
-        self.stddev = self.log_std.exp()
-        self.noise = noise  # gSDE: a function giving each state's exploration noise z·W, instead of a fresh draw
-
-    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        with torch.no_grad():
-            if self.noise is None:
-                return torch.normal(self.mean, self.stddev, generator=generator)
-            return self.mean + self.noise()
-
-    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
-        return (-((actions - self.mean) ** 2) / (2 * self.stddev**2) - self.log_std - LOG_SQRT_2PI).sum(-1)
-
-    def entropy(self) -> torch.Tensor:
-        return (0.5 + LOG_SQRT_2PI + self.log_std).sum(-1)
-
-    @property
-    def mode(self) -> torch.Tensor:
-        return self.mean
-
-
 class CategoricalHead(nn.Module):
     """Discrete actions: π(·|s) = Categorical(softmax(W·z + b))."""
 
@@ -213,7 +159,7 @@ class CategoricalHead(nn.Module):
         self.logits = layer_init(nn.Linear(latent_dim, num_actions), 0.01, ortho_init)
 
     def forward(self, latent):
-        return Categorical(self.logits(latent))
+        return Categorical.from_logits(self.logits(latent))
 
 
 class DiagGaussianHead(nn.Module):
@@ -225,7 +171,7 @@ class DiagGaussianHead(nn.Module):
         self.log_std = nn.Parameter(torch.full((action_dim,), float(log_std_init)))
 
     def forward(self, latent):
-        return DiagGaussian(self.mean(latent), self.log_std)
+        return DiagGaussian.from_log_std(self.mean(latent), self.log_std)
 
 
 class GSDEHead(nn.Module):
@@ -253,7 +199,8 @@ class GSDEHead(nn.Module):
     def forward(self, latent):
         features = latent.detach()  # the noise does not train the features (SB3's learn_features=False)
         variance = (features**2) @ (self.log_std.exp() ** 2)
-        return DiagGaussian(self.mean(latent), 0.5 * torch.log(variance + 1e-6), lambda: self.noise(features))
+        return DiagGaussian.from_log_std(self.mean(latent), 0.5 * torch.log(variance + 1e-6),
+                                         lambda: self.noise(features))
 
     def noise(self, features: torch.Tensor) -> torch.Tensor:
         """z·W_i for each state, with the noise matrix W_i of the env that produced it (not a fresh draw: the same
@@ -453,61 +400,64 @@ def minibatch_loss(agent, obs, actions, old_logprobs, advantages, returns, clip_
 # ==== 6. Update ================================================================================================
 
 
-class UpdateStatistics:
-    """What ppo_update logs, kept in tensors allocated once and read out at its end (an .item() per minibatch costs more
-    than some of a step's arithmetic): each minibatch's r, at the `part` it trained on, and its LOGGED values."""
+class Minibatches:
+    """A rollout as one batch of samples (obs, actions, old log-probs, advantages, returns), one per env step, cut
+    into minibatches of size M after each epoch's shuffle. Frames are scaled to floats here, once, not in every
+    minibatch of every epoch. (population.py's MemberMinibatches: a member axis before the batch, a shuffle each.)"""
 
-    def __init__(self, epochs: int, batch_size: int, minibatch_size: int, device):
-        self.ratios = torch.empty(epochs, batch_size, device=device)  # r of every sample, as it was trained on
-        self.log_ratios = torch.empty_like(self.ratios)
-        self.logged = torch.empty(epochs * (batch_size // minibatch_size), len(LOGGED), device=device)
-        self.minibatch_size, self.minibatches = minibatch_size, 0
+    def __init__(self, buffer: RolloutBuffer, advantages, returns, minibatch_size: int):
+        obs = buffer.obs.flatten(0, 1)
+        obs = NatureCNN.scale(obs) if obs.dtype == torch.uint8 else obs
+        self.samples = (obs, buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1), advantages.flatten(),
+                        returns.flatten())
+        self.values, self.returns = buffer.values.flatten(), returns.flatten()  # for the critic's explained variance
+        self.batch_size, self.minibatch_size = len(obs), minibatch_size
+        self.shuffled = [torch.empty_like(tensor) for tensor in self.samples]
 
-    def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
-        self.ratios[epoch, part], self.log_ratios[epoch, part] = ratio.detach(), log_ratio.detach()
-        self.logged[self.minibatches] = torch.stack([logged[name] for name in LOGGED])
-        self.minibatches += 1
+    def shuffle(self) -> None:
+        """A new random order, into the same memory every epoch: the minibatches are then slices, not gathers."""
+        permutation = torch.randperm(self.batch_size, device=self.values.device)
+        for tensor, shuffled in zip(self.samples, self.shuffled, strict=True):
+            torch.index_select(tensor, 0, permutation, out=shuffled)
 
-    def summary(self, clip_range: float, continuous: bool) -> dict:
-        """TensorBoard tags and values: the losses' means over the minibatches (of M samples each); movavg's feed, mean
-        |r − 1| before clipping, over the last epoch and minibatch; policy/action_std: the action noise's mean std."""
-        mean, ratios = dict(zip(LOGGED, self.logged.mean(0).tolist(), strict=True)), self.ratios
-        return {
-            **{f"losses/{name}": mean[name] for name in ("policy_loss", "value_loss", "entropy")},
-            "losses/approx_kl": ((ratios - 1.0) - self.log_ratios).mean().item(),  # KL(old‖new), estimator k3
-            "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
-            "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
-            "losses/ratio_deviation_last_minibatch": (ratios[-1, -self.minibatch_size:] - 1.0).abs().mean().item(),
-            **({"policy/action_std": mean["action_std"]} if continuous else {}),
-        }
+    def __iter__(self):
+        """(part, minibatch) of each minibatch: its slice of the shuffled batch, and its tensors."""
+        for minibatch in range(self.batch_size // self.minibatch_size):
+            part = slice(minibatch * self.minibatch_size, (minibatch + 1) * self.minibatch_size)
+            yield part, [tensor[part] for tensor in self.shuffled]
+
+    def statistics(self, epochs: int) -> runs.UpdateStatistics:
+        return runs.UpdateStatistics(epochs, self.batch_size, self.minibatch_size, self.values.device, LOGGED)
+
+    def explained_variance(self) -> float:
+        return runs.explained_variance(self.values, self.returns)
+
+
+def clip_grad_norm(agent: ActorCritic, max_norm: float) -> None:
+    """The global gradient-norm clip: all gradients scaled by min(1, max_norm / ‖g‖)."""
+    nn.utils.clip_grad_norm_(agent.parameters(), max_norm)
 
 
 def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, args: Args,
-               loss_function=minibatch_loss) -> dict:
+               loss_function=minibatch_loss, minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
     """K epochs over shuffled minibatches of size M, one gradient step on `loss_function` each (minibatch_loss, or
-    its runs.compiled version). Returns the update's statistics (UpdateStatistics.summary)."""
-    obs = buffer.obs.flatten(0, 1)
-    obs = NatureCNN.scale(obs) if obs.dtype == torch.uint8 else obs  # frames: once, not in every minibatch
-    samples = (obs, buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1), advantages.flatten(),
-               returns.flatten())
-    batch_size, minibatch_size, device = len(samples[0]), args.minibatch_size, samples[0].device
-    statistics = UpdateStatistics(args.update_epochs, batch_size, minibatch_size, device)
-    shuffled = [torch.empty_like(tensor) for tensor in samples]
+    its runs.compiled version). Returns the update's statistics (runs.UpdateStatistics.summary) and the critic's
+    explained variance. population.py passes its own minibatches (a member axis, a permutation per member), loss
+    (minibatch_loss vmapped over the members) and gradient clip (one norm per member)."""
+    minibatches = minibatches(buffer, advantages, returns, args.minibatch_size)
+    statistics = minibatches.statistics(args.update_epochs)
     settings = {"clip_range": clip_range, "vf_coef": args.vf_coef, "ent_coef": args.ent_coef}
     for epoch in range(args.update_epochs):
-        # Shuffled into the same memory every epoch: the minibatches are then slices of it, not gathers.
-        permutation = torch.randperm(batch_size, device=device)
-        for tensor, shuffled_tensor in zip(samples, shuffled, strict=True):
-            torch.index_select(tensor, 0, permutation, out=shuffled_tensor)
-        for minibatch in range(batch_size // minibatch_size):
-            part = slice(minibatch * minibatch_size, (minibatch + 1) * minibatch_size)
-            loss, ratio, log_ratio, logged = loss_function(agent, *(tensor[part] for tensor in shuffled), **settings)
-            optimizer.zero_grad()
+        minibatches.shuffle()
+        for part, minibatch in minibatches:
+            loss, ratio, log_ratio, logged = loss_function(agent, *minibatch, **settings)
+            agent.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            clip_gradients(agent, args.max_grad_norm)
             optimizer.step()
             statistics.add(epoch, part, ratio, log_ratio, logged)
-    return statistics.summary(clip_range, continuous=isinstance(agent.action_head, (DiagGaussianHead, GSDEHead)))
+    stats = statistics.summary(clip_range, continuous=isinstance(agent.action_head, (DiagGaussianHead, GSDEHead)))
+    return {**stats, "losses/explained_variance": minibatches.explained_variance()}
 
 
 # ==== 7. Training loop =========================================================================================
@@ -532,38 +482,46 @@ def train(args: Args, run: runs.Run) -> dict:
 
     # A new run resets the envs; a resumed one continues from its checkpoint. Either way `with` closes the envs and
     # the logs, and Ctrl-C (or SIGTERM) ends the loop after the iteration under way.
-    with run.start(vec_env, agent, optimizer, schedule, device, num_iterations * batch_size) as (global_step, iteration,
-                                                                                              next_obs):
-        while iteration < num_iterations:
-            iteration += 1
-            # Rollout: n_envs × n_steps transitions with the current policy, which is π_θold for this update.
-            next_obs, episodes = collect_rollout(vec_env, agent, buffer, next_obs, global_step, device,
-                                                 args.sde_sample_freq, args.truncation_bootstrap)
-            global_step += batch_size
+    with run.start(vec_env, agent, optimizer, schedule, device, num_iterations * batch_size) as start:
+        return training_loop(args, run, vec_env, agent, optimizer, schedule, buffer, start, loss_function)
 
-            # ε_t for this update, from the progress t/T; t includes the rollout just collected.
-            clip_range = schedule.value(global_step, args.total_timesteps)
 
-            # The learning rate: constant, or decayed linearly to 0 with the same progress.
-            learning_rate = learning_rate_at(args, global_step)
-            for group in optimizer.param_groups:
-                group["lr"] = learning_rate
+def training_loop(args: Args, run, vec_env, agent, optimizer, schedule, buffer: RolloutBuffer, start: tuple,
+                  loss_function=minibatch_loss, minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
+    """The iterations from `start` (global_step, iteration, next_obs) to the budget, or to Ctrl-C. population.py
+    runs its members through this loop too, with its own envs, agent, schedules, runs and update hooks."""
+    global_step, iteration, next_obs = start
+    batch_size = args.num_envs * args.num_steps
+    num_iterations = -(-args.total_timesteps // batch_size)
+    while iteration < num_iterations:
+        iteration += 1
+        # Rollout: n_envs × n_steps transitions with the current policy, which is π_θold for this update.
+        next_obs, episodes = collect_rollout(vec_env, agent, buffer, next_obs, global_step, buffer.rewards.device,
+                                             args.sde_sample_freq, args.truncation_bootstrap)
+        global_step += batch_size
 
-            # Advantages and value targets, then K epochs of minibatch steps on the clipped objective with ε_t.
-            advantages, returns = compute_gae(buffer.rewards, buffer.values, bootstrap_values(buffer), buffer.dones,
-                                              args.gamma, args.gae_lambda)
-            stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, args, loss_function)
+        # ε_t for this update, from the progress t/T; t includes the rollout just collected.
+        clip_range = schedule.value(global_step, args.total_timesteps)
 
-            # movavg: the size of this update's policy change goes into its window (the others ignore it).
-            schedule.observe(stats[CLIP_FEEDS[args.clip_feed]])
+        # The learning rate: constant, or decayed linearly to 0 with the same progress.
+        learning_rate = learning_rate_at(args, global_step)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate
 
-            stats["losses/explained_variance"] = runs.explained_variance(buffer.values.flatten(), returns.flatten())
-            run.log(global_step, episodes, clip_range, learning_rate, stats)
-            if run.stop_requested:
-                break
-            if iteration < num_iterations:
-                run.checkpoint_if_due(global_step, iteration, next_obs)
-        return run.finish(global_step, iteration, next_obs, finished=iteration >= num_iterations)
+        # Advantages and value targets, then K epochs of minibatch steps on the clipped objective with ε_t.
+        advantages, returns = compute_gae(buffer.rewards, buffer.values, bootstrap_values(buffer), buffer.dones,
+                                          args.gamma, args.gae_lambda)
+        stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, args, loss_function,
+                           minibatches, clip_gradients)
+
+        # movavg: the size of this update's policy change goes into its window (the others ignore it).
+        schedule.observe(stats[CLIP_FEEDS[args.clip_feed]])
+        run.log(global_step, episodes, clip_range, learning_rate, stats)
+        if run.stop_requested:
+            break
+        if iteration < num_iterations:
+            run.checkpoint_if_due(global_step, iteration, next_obs)
+    return run.finish(global_step, iteration, next_obs, finished=iteration >= num_iterations)
 
 
 def main(argv: list[str] | None = None) -> int:

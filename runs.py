@@ -317,13 +317,13 @@ class Run:
         self.train_seconds = checkpoint.get("train_seconds", 0.0) if checkpoint else 0.0
         self.progress = tqdm(total=total_steps, initial=self.global_step, unit="step", unit_scale=True,
                              dynamic_ncols=True, disable=not args.progress, desc=args.env_id)
-        self.stop = StopRequest()
-        self.start_time, self.start_step, self.last_save = time.time(), self.global_step, time.time()
         earlier_sessions = [] if checkpoint is None else checkpoint.get(  # older checkpoints: one, not recorded
             "sessions", [{"from_step": 0, "to_step": self.global_step, "recorded": False}])
         self.sessions = [*earlier_sessions, session_record(args, device, self.global_step)]
         if checkpoint is not None and self.sub_envs is None:  # Box2D, PyBullet, EnvPool: the episodes began anew
             self.sessions[-1]["new_episodes"] = True
+        self.stop = StopRequest()
+        self.start_time, self.start_step, self.last_save = time.time(), self.global_step, time.time()
         return self
 
     def __enter__(self):
@@ -400,6 +400,36 @@ class Run:
         else:
             print(f"Interrupted: checkpoint saved; continue with --resume --run-dir {self.run_dir}")
         return state
+
+
+class UpdateStatistics:
+    """What ppo_clip.ppo_update logs, kept in tensors allocated once and read out at its end (an .item() per minibatch
+    costs more than some of a step's arithmetic): each minibatch's r, at the `part` it trained on, and the values
+    `names` of what the loss returned to be logged (ppo_clip.LOGGED)."""
+
+    def __init__(self, epochs: int, batch_size: int, minibatch_size: int, device, names: tuple[str, ...]):
+        self.ratios = torch.empty(epochs, batch_size, device=device)  # r of every sample, as it was trained on
+        self.log_ratios = torch.empty_like(self.ratios)
+        self.logged = torch.empty(epochs * (batch_size // minibatch_size), len(names), device=device)
+        self.names, self.minibatch_size, self.minibatches = names, minibatch_size, 0
+
+    def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
+        self.ratios[epoch, part], self.log_ratios[epoch, part] = ratio.detach(), log_ratio.detach()
+        self.logged[self.minibatches] = torch.stack([logged[name] for name in self.names])
+        self.minibatches += 1
+
+    def summary(self, clip_range: float, continuous: bool) -> dict:
+        """TensorBoard tags and values: the losses' means over the minibatches (of M samples each); movavg's feed, mean
+        |r − 1| before clipping, over the last epoch and minibatch; policy/action_std: the action noise's mean std."""
+        mean, ratios = dict(zip(self.names, self.logged.mean(0).tolist(), strict=True)), self.ratios
+        return {
+            **{f"losses/{name}": mean[name] for name in ("policy_loss", "value_loss", "entropy")},
+            "losses/approx_kl": ((ratios - 1.0) - self.log_ratios).mean().item(),  # KL(old‖new), estimator k3
+            "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
+            "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
+            "losses/ratio_deviation_last_minibatch": (ratios[-1, -self.minibatch_size:] - 1.0).abs().mean().item(),
+            **({"policy/action_std": mean["action_std"]} if continuous else {}),
+        }
 
 
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:

@@ -69,13 +69,14 @@ def measure_population(task: str, iterations: int, size: int, backend: str, comp
     import torch
 
     import population
+    import stacked
 
     totals = dict.fromkeys(PIECES, 0.0)
     import envs
 
     timed(envs.EnvPoolVectorEnv if backend == "envpool" else gymnasium.vector.SyncVectorEnv, "step", totals,
           "env steps")
-    timed(population.StackedAgent, "__call__", totals, "rollout inference")
+    timed(stacked.StackedPolicy, "__call__", totals, "rollout inference")
     timed(torch.Tensor, "backward", totals, "loss and backward")
     original_init = population.Population.__init__
 

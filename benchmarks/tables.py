@@ -195,6 +195,20 @@ def update_against_table(measurements: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def train_against_table(measurements: list[dict]) -> str:
+    """train_against.py's measurements: each case's median train_seconds with each commit, and their ratio."""
+    lines = ["| case | commit | train_seconds (median) | timed runs | this / the earlier commit's |", "|" + "---|" * 5]
+    for m in measurements:
+        for case in m["cases"]:
+            seconds = case["train_seconds"]
+            for name, commit in (("against", m["against"]), ("this", m["machine"]["commit"])):
+                ratio = median(seconds["this"]) / median(seconds["against"])
+                lines.append(f"| {case['case']} | {commit} | {median(seconds[name]):.1f} s | "
+                             f"{', '.join(f'{value:.1f}' for value in seconds[name])} s | "
+                             f"{f'**{ratio:.3f}×**' if name == 'this' else '—'} |")
+    return "\n".join(lines)
+
+
 def floor_table(throughput: list[dict], breakdowns: list[dict]) -> str:
     """SB3's and our time per 1,000 env steps (throughput's medians, of the task's measurement with the most repeats)
     beside the floor (breakdown's env share plus kernels), and SB3's time over the floor: the largest ours/SB3 that
@@ -258,6 +272,9 @@ def tables(measurements: Path = MEASUREMENTS) -> dict[str, str]:
     if against := load(measurements / "update_against"):
         made["update-against"] = update_against_table(against)
         named["the update against an earlier commit"] = against
+    if trained := load(measurements / "train_against"):
+        made["train-against"] = train_against_table(trained)
+        named["whole runs against an earlier commit"] = trained
     for name, table, title in (("env_backends", env_backends_table, "EnvPool and gymnasium"),
                                ("carracing_frames", carracing_table, "CarRacing's frames")):
         if (path := measurements / f"{name}.json").exists():

@@ -15,11 +15,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib.util
-import json
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -28,6 +25,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+import machine  # noqa: E402
 from breakdown import kernel_seconds  # noqa: E402
 from throughput import config_for  # noqa: E402
 
@@ -35,11 +33,8 @@ import envs  # noqa: E402
 import ppo_clip  # noqa: E402
 
 
-def load_at(commit: str, directory: Path):
-    """`commit`'s ppo_clip.py as the module ppo_clip_COMMIT, from a git worktree of it made in `directory`."""
-    tree = directory / "tree"
-    subprocess.run(["git", "worktree", "add", "--detach", str(tree), commit], cwd=ROOT, check=True,
-                   capture_output=True)
+def load_at(commit: str, tree: Path):
+    """`commit`'s ppo_clip.py, from its worktree `tree`, as the module ppo_clip_COMMIT."""
     name = f"ppo_clip_{commit}"
     spec = importlib.util.spec_from_file_location(name, tree / "ppo_clip.py")
     module = importlib.util.module_from_spec(spec)
@@ -108,18 +103,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.rounds < 1:
         parser.error(f"--rounds must be at least 1, got {args.rounds}")
-    with tempfile.TemporaryDirectory() as directory:
-        try:
-            result = measure(load_at(args.against, Path(directory)), args.task, args.rounds)
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(Path(directory) / "tree")], cwd=ROOT,
-                           capture_output=True)
+    with machine.worktree(args.against) as tree:
+        result = measure(load_at(args.against, tree), args.task, args.rounds)
     print(report(result, args.against))
     if args.json:
-        import machine
-
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({**result, "against": args.against, "machine": machine.context()}, indent=2))
+        machine.write(args.json, {**result, "against": args.against})
     return 0
 
 

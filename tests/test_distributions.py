@@ -3,14 +3,14 @@
 import pytest
 import torch
 
-from ppo_clip import Categorical, DiagGaussian
+from distributions import Categorical, DiagGaussian
 
 
 def test_categorical_matches_torch():
     torch.manual_seed(0)
     logits = (3 * torch.randn(64, 5)).requires_grad_()
     actions = torch.randint(0, 5, (64,))
-    ours, reference = Categorical(logits), torch.distributions.Categorical(logits=logits)
+    ours, reference = Categorical.from_logits(logits), torch.distributions.Categorical(logits=logits)
     assert torch.allclose(ours.log_prob(actions), reference.log_prob(actions), atol=1e-6)
     assert torch.allclose(ours.entropy(), reference.entropy(), atol=1e-6)
     assert torch.equal(ours.mode, reference.mode)
@@ -22,7 +22,7 @@ def test_categorical_matches_torch():
 def test_categorical_samples_match_torch():
     logits = torch.randn(4096, 3)
     torch.manual_seed(1)
-    ours = Categorical(logits).sample()
+    ours = Categorical.from_logits(logits).sample()
     torch.manual_seed(1)
     reference = torch.distributions.Categorical(logits=logits).sample()
     assert (ours == reference).float().mean() > 0.999  # the same draws (softmax vs exp(log-softmax) may round apart)
@@ -34,7 +34,7 @@ def test_diag_gaussian_matches_torch(per_sample_std):
     mean = torch.randn(64, 3, requires_grad=True)
     log_std = (0.5 * torch.randn(64, 3) if per_sample_std else 0.5 * torch.randn(3)).requires_grad_()
     actions = torch.randn(64, 3) * 2
-    ours = DiagGaussian(mean, log_std)
+    ours = DiagGaussian.from_log_std(mean, log_std)
     reference = torch.distributions.Independent(torch.distributions.Normal(mean, log_std.exp().expand_as(mean)), 1)
     assert torch.allclose(ours.log_prob(actions), reference.log_prob(actions), atol=1e-5)
     assert torch.allclose(ours.entropy(), reference.entropy(), atol=1e-5)

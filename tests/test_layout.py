@@ -2,6 +2,7 @@
 at most 575) and functions of at most 60."""
 
 import ast
+import re
 import subprocess
 
 import pytest
@@ -35,3 +36,16 @@ def test_modules_and_functions_stay_short():
                     too_long.append(f"{path}:{node.lineno} {node.name}: {length} lines, more than {FUNCTION_LINES}")
     assert not too_long, "\n".join(too_long)
 
+
+
+def test_population_has_no_second_copy_of_the_lecture():
+    # Its own rollout, update or loop would be a second place to fix; rebuilding objects behind their constructors
+    # (__new__, vars().update) would hide what they hold.
+    for path in ("population.py", "stacked.py"):
+        tree = ast.parse((ROOT / path).read_text())
+        names = {node.name for node in ast.walk(tree) if isinstance(node, ast.FunctionDef)}
+        assert not names & {"collect_rollout", "compute_gae", "ppo_update", "update", "train_loop", "training_loop"}
+        source = ast.unparse(tree)
+        for written in ("__new__", "torch.optim.Adam(", "compute_gae("):
+            assert written not in source, f"{path}: {written}"
+        assert not re.search(r"vars\([^)]*\)\.update", source), path

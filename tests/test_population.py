@@ -15,6 +15,7 @@ import configuration
 import population
 import ppo_clip
 import runs
+import stacked
 from conftest import ROOT, checkpoint_step, finish, wait_until
 
 SMALL = ["--env-id", "CartPole-v1", "--total-timesteps", "2048", "--eval-episodes", "0"]
@@ -51,7 +52,7 @@ def test_one_update_equals_the_single_run_update(env_id, settings, tmp_path):
     buffer.actions.copy_(torch.randint(0, 2, buffer.actions.shape, generator=generator) if buffer.actions.dtype ==
                          torch.long else torch.randn(buffer.actions.shape, generator=generator))
     advantages, returns = torch.randn(buffer.rewards.shape, generator=generator), torch.randn(buffer.rewards.shape)
-    clip_ranges = torch.tensor([0.2, 0.15, 0.1])
+    clip_ranges = [0.2, 0.15, 0.1]
     args = members[0].args
     expected = []
     for i, member in enumerate(members):
@@ -63,14 +64,16 @@ def test_one_update_equals_the_single_run_update(env_id, settings, tmp_path):
             getattr(single_buffer, name).copy_(getattr(buffer, name)[:, columns])
         torch.set_rng_state(member.generator.get_state())  # the single run's global stream is the member's
         ppo_clip.ppo_update(single, ppo_clip.make_optimizer(single, args), single_buffer, advantages[:, columns],
-                            returns[:, columns], float(clip_ranges[i]), args)
+                            returns[:, columns], clip_ranges[i], args)
         expected.append(single)
-    pop.update(advantages, returns, clip_ranges)
+    stats = ppo_clip.ppo_update(pop.policy, pop.optimizer, buffer, advantages, returns, clip_ranges, args, pop.loss,
+                                pop.minibatches, stacked.clip_member_grad_norms)
+    assert all(len(values) == len(members) for values in stats.values())  # each statistic, one per member
     for single, member, i in zip(expected, members, range(len(members)), strict=True):
         initial = dict(member.agent.named_parameters())
         assert not all(torch.equal(tensor, initial[name]) for name, tensor in single.named_parameters())  # it trained
         for name, tensor in single.named_parameters():
-            torch.testing.assert_close(pop.stacked.params[name][i], tensor, rtol=1e-5, atol=1e-6, msg=name)
+            torch.testing.assert_close(pop.policy.params[name][i], tensor, rtol=1e-5, atol=1e-6, msg=name)
 
 
 def test_gradients_are_clipped_per_member():
@@ -82,7 +85,7 @@ def test_gradients_are_clipped_per_member():
     for single, grad in zip(singles, flat.grad, strict=True):
         single.grad = grad.clone()
         nn.utils.clip_grad_norm_([single], 0.5)
-    norms = population.clip_grad_norms_(flat, 0.5)
+    norms = stacked.clip_grad_norms_(flat, 0.5)
     assert norms.tolist() == pytest.approx([130.0, (0.01**2 + 0.02**2 + 0.03**2) ** 0.5])
     for single, grad in zip(singles, flat.grad, strict=True):
         assert torch.allclose(grad, single.grad)
@@ -180,6 +183,28 @@ def test_members_that_differ_in_other_settings_are_refused():
                        match="differ only in seed and strategy; these differ: --learning-rate"):
         population.check_members(settings)
     population.check_members([member_args("CartPole-v1", 1), member_args("CartPole-v1", 2, "zshape")])
+    # training_loop feeds movavg's window one statistic for the population, the one the members' --clip-feed names
+    settings = [member_args("CartPole-v1", 1, "movavg"),
+                member_args("CartPole-v1", 2, "movavg", clip_feed="last-epoch")]
+    with pytest.raises(configuration.UsageError, match="these differ: --clip-feed"):
+        population.check_members(settings)
+
+
+def test_a_population_trains_through_the_lectures_loop(tmp_path, monkeypatch):
+    # population.py keeps no rollout, GAE, update, loop or optimizer of its own: it calls ppo_clip's, with its hooks
+    called = {name: 0 for name in ("training_loop", "collect_rollout", "compute_gae", "ppo_update", "make_optimizer")}
+    def spy(name, function):
+        def counted(*args, **kwargs):
+            called[name] += 1
+            return function(*args, **kwargs)
+        return counted
+
+    for name in called:
+        monkeypatch.setattr(ppo_clip, name, spy(name, getattr(ppo_clip, name)))
+    assert train(*SMALL, "--seeds", "1,2", "--out", tmp_path) == 0
+    iterations = 2048 // (8 * 32)
+    assert called == {"training_loop": 1, "collect_rollout": iterations, "compute_gae": iterations,
+                      "ppo_update": iterations, "make_optimizer": 1 + 2}  # the stacked Adam, and each member's
 
 
 def test_a_member_whose_run_has_started_is_refused(tmp_path, capsys):
