@@ -275,7 +275,7 @@ class Population:
         self.buffer = ppo_clip.RolloutBuffer(self.args.num_steps, len(members) * self.args.num_envs,
                                              space.single_observation_space, space.single_action_space, device)
         self.loss = stacked.MemberLoss(self.policy, self.args.compile)
-        self.minibatches = functools.partial(MemberMinibatches, generators=self.policy.generators)
+        self.make_minibatches = functools.partial(MemberMinibatches, generators=self.policy.generators)
 
     def train(self) -> list[dict]:
         """ppo_clip.training_loop for every member at once; returns each member's final checkpoint."""
@@ -283,7 +283,7 @@ class Population:
                  torch.cat([member.next_obs for member in self.members]))
         return ppo_clip.training_loop(self.args, self.runs, self.envs, self.policy, self.optimizer,
                                       MemberSchedules(self.members), self.buffer, start, self.loss,
-                                      self.minibatches, stacked.clip_member_grad_norms)
+                                      self.make_minibatches, stacked.clip_member_grad_norms)
 
 
 # ==============================================================================================================

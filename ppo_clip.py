@@ -142,7 +142,7 @@ class NatureCNN(nn.Module):
 
     @staticmethod
     def scale(obs: torch.Tensor) -> torch.Tensor:
-        """uint8 frames to float32 in [0, 1], channels-last. ppo_update scales its whole batch once, so that the
+        """uint8 frames to float32 in [0, 1], channels-last. Minibatches scales a whole rollout once, so that the
         minibatches of its K epochs arrive as floats (one cast and divide per update, not one per minibatch)."""
         return obs.contiguous(memory_format=torch.channels_last).float() / 255.0
 
@@ -439,19 +439,19 @@ def clip_grad_norm(agent: ActorCritic, max_norm: float) -> None:
 
 
 def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, args: Args,
-               loss_function=minibatch_loss, minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
+               loss_function=minibatch_loss, make_minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
     """K epochs over shuffled minibatches of size M, one gradient step on `loss_function` each (minibatch_loss, or
     its runs.compiled version). Returns the update's statistics (runs.UpdateStatistics.summary) and the critic's
     explained variance. population.py passes its own minibatches (a member axis, a permutation per member), loss
     (minibatch_loss vmapped over the members) and gradient clip (one norm per member)."""
-    minibatches = minibatches(buffer, advantages, returns, args.minibatch_size)
+    minibatches = make_minibatches(buffer, advantages, returns, args.minibatch_size)
     statistics = minibatches.statistics(args.update_epochs)
     settings = {"clip_range": clip_range, "vf_coef": args.vf_coef, "ent_coef": args.ent_coef}
     for epoch in range(args.update_epochs):
         minibatches.shuffle()
         for part, minibatch in minibatches:
             loss, ratio, log_ratio, logged = loss_function(agent, *minibatch, **settings)
-            agent.zero_grad()
+            agent.zero_grad()  # (a population's agent zeroes its one flat gradient in place)
             loss.backward()
             clip_gradients(agent, args.max_grad_norm)
             optimizer.step()
@@ -487,7 +487,7 @@ def train(args: Args, run: runs.Run) -> dict:
 
 
 def training_loop(args: Args, run, vec_env, agent, optimizer, schedule, buffer: RolloutBuffer, start: tuple,
-                  loss_function=minibatch_loss, minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
+                  loss_function=minibatch_loss, make_minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
     """The iterations from `start` (global_step, iteration, next_obs) to the budget, or to Ctrl-C. population.py
     runs its members through this loop too, with its own envs, agent, schedules, runs and update hooks."""
     global_step, iteration, next_obs = start
@@ -512,7 +512,7 @@ def training_loop(args: Args, run, vec_env, agent, optimizer, schedule, buffer: 
         advantages, returns = compute_gae(buffer.rewards, buffer.values, bootstrap_values(buffer), buffer.dones,
                                           args.gamma, args.gae_lambda)
         stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, args, loss_function,
-                           minibatches, clip_gradients)
+                           make_minibatches, clip_gradients)
 
         # movavg: the size of this update's policy change goes into its window (the others ignore it).
         schedule.observe(stats[CLIP_FEEDS[args.clip_feed]])

@@ -67,7 +67,7 @@ def test_one_update_equals_the_single_run_update(env_id, settings, tmp_path):
                             returns[:, columns], clip_ranges[i], args)
         expected.append(single)
     stats = ppo_clip.ppo_update(pop.policy, pop.optimizer, buffer, advantages, returns, clip_ranges, args, pop.loss,
-                                pop.minibatches, stacked.clip_member_grad_norms)
+                                pop.make_minibatches, stacked.clip_member_grad_norms)
     assert all(len(values) == len(members) for values in stats.values())  # each statistic, one per member
     for single, member, i in zip(expected, members, range(len(members)), strict=True):
         initial = dict(member.agent.named_parameters())
