@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python}
 OUT=benchmarks/measurements
-groups=("${@:-throughput breakdown update-against env-backends carracing population}")
+groups=("${@:-throughput breakdown update-against train-against env-backends carracing population}")
 for group in ${groups[*]}; do
   case $group in
     throughput)
@@ -34,6 +34,10 @@ for group in ${groups[*]}; do
       mkdir -p "$OUT/update_against"
       "$PYTHON" benchmarks/update_against.py --against aa15264 --task CarRacing-v3 --rounds 3 \
         --json "$OUT/update_against/CarRacing-v3.json" ;;
+    train-against)
+      # whole runs against aa15264's, before population.py trained through ppo_clip.training_loop (issue 50)
+      mkdir -p "$OUT/train_against"
+      "$PYTHON" benchmarks/train_against.py --against aa15264 --repeats 3 --json "$OUT/train_against/aa15264.json" ;;
     env-backends)
       "$PYTHON" benchmarks/env_backends.py --steps 2000 --repeats 3 --json "$OUT/env_backends.json" ;;
     carracing)
@@ -59,8 +63,8 @@ Walker2d-v5 study 8 gymnasium envpool
 HalfCheetah-v5 study 8 gymnasium
 TASKS
       ;;
-    *) echo "measure.sh: unknown group '$group'; choose from throughput, breakdown, update-against, env-backends," \
-         "carracing, population" >&2; exit 2 ;;
+    *) echo "measure.sh: unknown group '$group'; choose from throughput, breakdown, update-against, train-against," \
+         "env-backends, carracing, population" >&2; exit 2 ;;
   esac
 done
 "$PYTHON" benchmarks/tables.py

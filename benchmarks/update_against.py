@@ -3,7 +3,7 @@
     python benchmarks/update_against.py --against aa15264 --task CarRacing-v3 --rounds 3
 
 The earlier commit's ppo_clip.py is loaded from a temporary git worktree of it, as a module of its own beside this
-one's (both on this tree's envs.py and runs.py). Each builds its own networks and Adam from the same seed, one rollout
+one's, each on its own commit's envs.py, runs.py and the rest. Each builds its own networks and Adam from the same seed, one rollout
 of the task's study settings is collected with this commit's code, and the two `ppo_update`s then alternate on that
 rollout, `--rounds` times each, so that whatever the machine does meanwhile falls on both alike. Under torch's
 profiler, one epoch of each gives its kernels' seconds (as breakdown.py counts them), times the epochs. One torch
@@ -34,12 +34,23 @@ import ppo_clip  # noqa: E402
 
 
 def load_at(commit: str, tree: Path):
-    """`commit`'s ppo_clip.py, from its worktree `tree`, as the module ppo_clip_COMMIT."""
+    """`commit`'s ppo_clip.py, from its worktree `tree`, as the module ppo_clip_COMMIT, with the modules it imports
+    (envs, runs, ...) from `tree` too: this commit's are set aside while it loads and put back after, so that each
+    ppo_clip runs on its own commit's code."""
     name = f"ppo_clip_{commit}"
-    spec = importlib.util.spec_from_file_location(name, tree / "ppo_clip.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module  # dataclasses looks its module up while it builds Args
-    spec.loader.exec_module(module)
+    local = {path.stem for path in tree.glob("*.py")}
+    own = {module: sys.modules.pop(module) for module in list(sys.modules) if module in local}
+    sys.path.insert(0, str(tree))
+    try:
+        spec = importlib.util.spec_from_file_location(name, tree / "ppo_clip.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module  # dataclasses looks its module up while it builds Args
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(tree))
+        for loaded in [loaded for loaded in sys.modules if loaded in local]:
+            del sys.modules[loaded]
+        sys.modules.update(own)
     return module
 
 
