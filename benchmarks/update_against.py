@@ -5,9 +5,9 @@
 The earlier commit's ppo_clip.py is loaded from a temporary git worktree of it, as a module of its own beside this
 one's, each on its own commit's envs.py, runs.py and the rest. Each builds its own networks and Adam from the same
 seed, one rollout of the task's study settings is collected with this commit's code, and the two `ppo_update`s then
-alternate on that rollout, `--rounds` times each, so that whatever the machine does meanwhile falls on both alike. Under torch's
-profiler, one epoch of each gives its kernels' seconds (as breakdown.py counts them), times the epochs. One torch
-thread. A machine's noise moves a single timing by 10% or more here; the ratio of the medians moves far less.
+alternate on that rollout, `--rounds` times each, so that whatever the machine does meanwhile falls on both alike.
+Under torch's profiler, one epoch of each gives its kernels' seconds (as breakdown.py counts them), times the epochs.
+One torch thread. A machine's noise moves a single timing by 10% or more here; the ratio of the medians moves far less.
 """
 
 from __future__ import annotations
