@@ -81,19 +81,19 @@ class Member:
     next_obs: torch.Tensor | None = None
 
 
-class StackedStatistics(runs.UpdateStatistics):
-    """runs.UpdateStatistics of N members at once: its tensors with a leading member axis, so that a minibatch's
+class StackedStatistics(ppo_clip.UpdateStatistics):
+    """ppo_clip.UpdateStatistics of N members at once: its tensors with a leading member axis, so that a minibatch's
     statistics are stored in a few operations for the population, not a few for each member."""
 
     def __init__(self, members: int, epochs: int, batch_size: int, minibatch_size: int, device):
-        super().__init__(epochs, batch_size, minibatch_size, device, ppo_clip.LOGGED)
+        super().__init__(epochs, batch_size, minibatch_size, device)
         self.ratios = torch.empty(members, *self.ratios.shape, device=device)
         self.log_ratios = torch.empty_like(self.ratios)
         self.logged = torch.empty(members, *self.logged.shape, device=device)
 
     def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
         self.ratios[:, epoch, part], self.log_ratios[:, epoch, part] = ratio.detach(), log_ratio.detach()
-        self.logged[:, self.minibatches] = torch.stack([logged[name] for name in self.names], dim=1)
+        self.logged[:, self.minibatches] = torch.stack([logged[name] for name in ppo_clip.LOGGED], dim=1)
         self.minibatches += 1
 
     def summary(self, clip_range: list, continuous: bool) -> dict:
@@ -103,7 +103,7 @@ class StackedStatistics(runs.UpdateStatistics):
         for i in range(len(self.ratios)):
             member = copy.copy(self)
             member.ratios, member.log_ratios, member.logged = self.ratios[i], self.log_ratios[i], self.logged[i]
-            summaries.append(runs.UpdateStatistics.summary(member, float(clip_ranges[i]), continuous))
+            summaries.append(ppo_clip.UpdateStatistics.summary(member, float(clip_ranges[i]), continuous))
         return {tag: [summary[tag] for summary in summaries] for tag in summaries[0]}
 
 
@@ -115,7 +115,8 @@ def member_columns(tensor: torch.Tensor, members: int) -> torch.Tensor:
 
 class MemberMinibatches(ppo_clip.Minibatches):
     """ppo_clip.Minibatches of N members: each sample tensor (N, batch, ...), each member's samples in its single
-    run's order, shuffled by a permutation of its own (drawn from its own stream) and cut as its single run's."""
+    run's order (member_columns, not the single run's flattened batch: an __init__ of its own), shuffled by a
+    permutation of its own (drawn from its own stream) and cut as its single run's."""
 
     def __init__(self, buffer, advantages, returns, minibatch_size: int, generators: list[torch.Generator]):
         n = self.members = len(generators)
@@ -132,7 +133,7 @@ class MemberMinibatches(ppo_clip.Minibatches):
         self.shuffled = [tensor[self.rows, permutations] for tensor in self.samples]
 
     def __iter__(self):
-        for part, _ in super().__iter__():
+        for part in self.parts():
             yield part, [tensor[:, part] for tensor in self.shuffled]
 
     def statistics(self, epochs: int) -> StackedStatistics:
@@ -178,7 +179,7 @@ class MemberEnvs:
 
     def close(self) -> None:
         if self.threads is not None:
-            self.threads.shutdown()
+            self.threads.shutdown(wait=False, cancel_futures=True)
 
 
 class MemberSchedules:
@@ -251,7 +252,7 @@ class MemberRuns:
         """Every member's checkpoint (its final one with summary.json when `final`), all at the same step."""
         self.store_optimizer_states()
         next_obs = next_obs.view(len(self.members), -1, *next_obs.shape[1:])
-        return [getattr(member.run, "finish" if final else "save")(global_step, iteration, next_obs[i],
+        return [getattr(member.run, "finish" if final else "save")(global_step, iteration, next_obs[i].clone(),
                                                                    finished=finished)
                 for i, member in enumerate(self.members)]
 
@@ -275,15 +276,16 @@ class Population:
         self.buffer = ppo_clip.RolloutBuffer(self.args.num_steps, len(members) * self.args.num_envs,
                                              space.single_observation_space, space.single_action_space, device)
         self.loss = stacked.MemberLoss(self.policy, self.args.compile)
-        self.make_minibatches = functools.partial(MemberMinibatches, generators=self.policy.generators)
+        self.update = functools.partial(ppo_clip.ppo_update, clip_gradients=stacked.clip_member_grad_norms,
+                                        make_minibatches=functools.partial(MemberMinibatches,
+                                                                           generators=self.policy.generators))
 
     def train(self) -> list[dict]:
         """ppo_clip.training_loop for every member at once; returns each member's final checkpoint."""
         start = (self.members[0].global_step, self.members[0].run.iteration,
                  torch.cat([member.next_obs for member in self.members]))
         return ppo_clip.training_loop(self.args, self.runs, self.envs, self.policy, self.optimizer,
-                                      MemberSchedules(self.members), self.buffer, start, self.loss,
-                                      self.make_minibatches, stacked.clip_member_grad_norms)
+                                      MemberSchedules(self.members), self.buffer, start, self.loss, self.update)
 
 
 # ==============================================================================================================
@@ -439,12 +441,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"population.py: error: {error}", file=sys.stderr)
         return 2
     args = settings[0]
-    batch_size = args.num_envs * args.num_steps
+    total_steps = ppo_clip.num_iterations(args) * args.num_envs * args.num_steps
     with contextlib.ExitStack() as stack:
         for member in members:
             run = stack.enter_context(member.run.start(member.vec_env, member.agent, member.optimizer,
-                                                       member.schedule, device,
-                                                       -(-args.total_timesteps // batch_size) * batch_size))
+                                                       member.schedule, device, total_steps))
             member.global_step, _, member.next_obs = run
         for member in members:  # the session record says how the run was made, and with which others
             member.run.sessions[-1].update(population=len(members),

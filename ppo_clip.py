@@ -3,8 +3,8 @@
     L(θ) = E[ min( r·Â, clip(r, 1 − ε_k, 1 + ε_k)·Â ) ],     r = π_θ(a|s) / π_θold(a|s)
 
 ε_k is held fixed during update k and recomputed before it by one of five strategies (schedules.py): constant,
-linear, exponential, zshape, movavg. The surrogate is `clipped_surrogate()` in section 5; train() at the end puts the
-pieces together. The method and the study's settings: docs/method.md.
+linear, exponential, zshape, movavg. The surrogate is `clipped_surrogate()` in section 5; training_loop() at the end
+puts the pieces together. The method and the study's settings: docs/method.md.
 
 The file reads top to bottom:
     1. Args             every setting, its default and its --help line; the study's tasks override the defaults
@@ -13,7 +13,7 @@ The file reads top to bottom:
     4. advantages       GAE(γ, λ)
     5. the objective    the clipped surrogate with ε_t, and the loss of one minibatch
     6. update           K epochs of minibatch Adam on the loss
-    7. train            rollout → ε_t → learning rate → GAE → update → movavg's observation → logging
+    7. training loop    rollout → ε_t → learning rate → GAE → update → movavg's observation → logging
 The run machinery (run directory, checkpoints, resume, Ctrl-C, evaluation) is runs.py, the flags and the order of a
 run's settings configuration.py, the tasks tasks.py, the environments and their wrappers envs.py, the action
 distributions distributions.py. population.py trains many runs at once through this file's own training_loop.
@@ -400,6 +400,35 @@ def minibatch_loss(agent, obs, actions, old_logprobs, advantages, returns, clip_
 # ==== 6. Update ================================================================================================
 
 
+class UpdateStatistics:
+    """What ppo_update logs, kept in tensors allocated once and read out at its end (an .item() per minibatch costs more
+    than some of a step's arithmetic): each minibatch's r, at the `part` it trained on, and its LOGGED values."""
+
+    def __init__(self, epochs: int, batch_size: int, minibatch_size: int, device):
+        self.ratios = torch.empty(epochs, batch_size, device=device)  # r of every sample, as it was trained on
+        self.log_ratios = torch.empty_like(self.ratios)
+        self.logged = torch.empty(epochs * (batch_size // minibatch_size), len(LOGGED), device=device)
+        self.minibatch_size, self.minibatches = minibatch_size, 0
+
+    def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
+        self.ratios[epoch, part], self.log_ratios[epoch, part] = ratio.detach(), log_ratio.detach()
+        self.logged[self.minibatches] = torch.stack([logged[name] for name in LOGGED])
+        self.minibatches += 1
+
+    def summary(self, clip_range: float, continuous: bool) -> dict:
+        """TensorBoard tags and values: the losses' means over the minibatches (of M samples each); movavg's feed, mean
+        |r − 1| before clipping, over the last epoch and minibatch; policy/action_std: the action noise's mean std."""
+        mean, ratios = dict(zip(LOGGED, self.logged.mean(0).tolist(), strict=True)), self.ratios
+        return {
+            **{f"losses/{name}": mean[name] for name in ("policy_loss", "value_loss", "entropy")},
+            "losses/approx_kl": ((ratios - 1.0) - self.log_ratios).mean().item(),  # KL(old‖new), estimator k3
+            "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
+            "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
+            "losses/ratio_deviation_last_minibatch": (ratios[-1, -self.minibatch_size:] - 1.0).abs().mean().item(),
+            **({"policy/action_std": mean["action_std"]} if continuous else {}),
+        }
+
+
 class Minibatches:
     """A rollout as one batch of samples (obs, actions, old log-probs, advantages, returns), one per env step, cut
     into minibatches of size M after each epoch's shuffle. Frames are scaled to floats here, once, not in every
@@ -420,14 +449,18 @@ class Minibatches:
         for tensor, shuffled in zip(self.samples, self.shuffled, strict=True):
             torch.index_select(tensor, 0, permutation, out=shuffled)
 
-    def __iter__(self):
-        """(part, minibatch) of each minibatch: its slice of the shuffled batch, and its tensors."""
+    def parts(self):
+        """Each minibatch's slice of the shuffled batch."""
         for minibatch in range(self.batch_size // self.minibatch_size):
-            part = slice(minibatch * self.minibatch_size, (minibatch + 1) * self.minibatch_size)
+            yield slice(minibatch * self.minibatch_size, (minibatch + 1) * self.minibatch_size)
+
+    def __iter__(self):
+        """(part, minibatch) of each minibatch: its slice, and its tensors."""
+        for part in self.parts():
             yield part, [tensor[part] for tensor in self.shuffled]
 
-    def statistics(self, epochs: int) -> runs.UpdateStatistics:
-        return runs.UpdateStatistics(epochs, self.batch_size, self.minibatch_size, self.values.device, LOGGED)
+    def statistics(self, epochs: int) -> UpdateStatistics:
+        return UpdateStatistics(epochs, self.batch_size, self.minibatch_size, self.values.device)
 
     def explained_variance(self) -> float:
         return runs.explained_variance(self.values, self.returns)
@@ -438,10 +471,10 @@ def clip_grad_norm(agent: ActorCritic, max_norm: float) -> None:
     nn.utils.clip_grad_norm_(agent.parameters(), max_norm)
 
 
-def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range: float, args: Args,
+def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, clip_range, args: Args,
                loss_function=minibatch_loss, make_minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
     """K epochs over shuffled minibatches of size M, one gradient step on `loss_function` each (minibatch_loss, or
-    its runs.compiled version). Returns the update's statistics (runs.UpdateStatistics.summary) and the critic's
+    its runs.compiled version). Returns the update's statistics (UpdateStatistics.summary) and the critic's
     explained variance. population.py passes its own minibatches (a member axis, a permutation per member), loss
     (minibatch_loss vmapped over the members) and gradient clip (one norm per member)."""
     minibatches = make_minibatches(buffer, advantages, returns, args.minibatch_size)
@@ -451,7 +484,7 @@ def ppo_update(agent, optimizer, buffer: RolloutBuffer, advantages, returns, cli
         minibatches.shuffle()
         for part, minibatch in minibatches:
             loss, ratio, log_ratio, logged = loss_function(agent, *minibatch, **settings)
-            agent.zero_grad()  # (a population's agent zeroes its one flat gradient in place)
+            agent.zero_grad()  # all the gradients Adam steps
             loss.backward()
             clip_gradients(agent, args.max_grad_norm)
             optimizer.step()
@@ -469,9 +502,6 @@ def train(args: Args, run: runs.Run) -> dict:
     device = runs.resolve_device(args.device)
     torch.set_num_threads(args.torch_threads)
     torch.manual_seed(args.seed)
-    batch_size = args.num_envs * args.num_steps
-    num_iterations = -(-args.total_timesteps // batch_size)  # at least T steps, as Stable-Baselines3
-
     vec_env = envs.make_vec_env(args, args.num_envs, args.vector_env, run.sub_envs)
     agent = make_agent(args, vec_env.single_observation_space, vec_env.single_action_space, device)
     optimizer = make_optimizer(agent, args)
@@ -482,18 +512,23 @@ def train(args: Args, run: runs.Run) -> dict:
 
     # A new run resets the envs; a resumed one continues from its checkpoint. Either way `with` closes the envs and
     # the logs, and Ctrl-C (or SIGTERM) ends the loop after the iteration under way.
-    with run.start(vec_env, agent, optimizer, schedule, device, num_iterations * batch_size) as start:
+    total_steps = num_iterations(args) * args.num_envs * args.num_steps
+    with run.start(vec_env, agent, optimizer, schedule, device, total_steps) as start:
         return training_loop(args, run, vec_env, agent, optimizer, schedule, buffer, start, loss_function)
 
 
+def num_iterations(args: Args) -> int:
+    """Rollouts of num_envs × num_steps until at least T steps (as Stable-Baselines3)."""
+    return -(-args.total_timesteps // (args.num_envs * args.num_steps))
+
+
 def training_loop(args: Args, run, vec_env, agent, optimizer, schedule, buffer: RolloutBuffer, start: tuple,
-                  loss_function=minibatch_loss, make_minibatches=Minibatches, clip_gradients=clip_grad_norm) -> dict:
+                  loss_function=minibatch_loss, update=ppo_update) -> dict:
     """The iterations from `start` (global_step, iteration, next_obs) to the budget, or to Ctrl-C. population.py
-    runs its members through this loop too, with its own envs, agent, schedules, runs and update hooks."""
+    runs its members through this loop too, with its own envs, agent, schedules, runs, loss and update hooks."""
     global_step, iteration, next_obs = start
     batch_size = args.num_envs * args.num_steps
-    num_iterations = -(-args.total_timesteps // batch_size)
-    while iteration < num_iterations:
+    while iteration < num_iterations(args):
         iteration += 1
         # Rollout: n_envs × n_steps transitions with the current policy, which is π_θold for this update.
         next_obs, episodes = collect_rollout(vec_env, agent, buffer, next_obs, global_step, buffer.rewards.device,
@@ -511,17 +546,16 @@ def training_loop(args: Args, run, vec_env, agent, optimizer, schedule, buffer: 
         # Advantages and value targets, then K epochs of minibatch steps on the clipped objective with ε_t.
         advantages, returns = compute_gae(buffer.rewards, buffer.values, bootstrap_values(buffer), buffer.dones,
                                           args.gamma, args.gae_lambda)
-        stats = ppo_update(agent, optimizer, buffer, advantages, returns, clip_range, args, loss_function,
-                           make_minibatches, clip_gradients)
+        stats = update(agent, optimizer, buffer, advantages, returns, clip_range, args, loss_function)
 
         # movavg: the size of this update's policy change goes into its window (the others ignore it).
         schedule.observe(stats[CLIP_FEEDS[args.clip_feed]])
         run.log(global_step, episodes, clip_range, learning_rate, stats)
         if run.stop_requested:
             break
-        if iteration < num_iterations:
+        if iteration < num_iterations(args):
             run.checkpoint_if_due(global_step, iteration, next_obs)
-    return run.finish(global_step, iteration, next_obs, finished=iteration >= num_iterations)
+    return run.finish(global_step, iteration, next_obs, finished=iteration >= num_iterations(args))
 
 
 def main(argv: list[str] | None = None) -> int:

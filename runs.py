@@ -402,36 +402,6 @@ class Run:
         return state
 
 
-class UpdateStatistics:
-    """What ppo_clip.ppo_update logs, kept in tensors allocated once and read out at its end (an .item() per minibatch
-    costs more than some of a step's arithmetic): each minibatch's r, at the `part` it trained on, and the values
-    `names` of what the loss returned to be logged (ppo_clip.LOGGED)."""
-
-    def __init__(self, epochs: int, batch_size: int, minibatch_size: int, device, names: tuple[str, ...]):
-        self.ratios = torch.empty(epochs, batch_size, device=device)  # r of every sample, as it was trained on
-        self.log_ratios = torch.empty_like(self.ratios)
-        self.logged = torch.empty(epochs * (batch_size // minibatch_size), len(names), device=device)
-        self.names, self.minibatch_size, self.minibatches = names, minibatch_size, 0
-
-    def add(self, epoch: int, part: slice, ratio, log_ratio, logged: dict) -> None:
-        self.ratios[epoch, part], self.log_ratios[epoch, part] = ratio.detach(), log_ratio.detach()
-        self.logged[self.minibatches] = torch.stack([logged[name] for name in self.names])
-        self.minibatches += 1
-
-    def summary(self, clip_range: float, continuous: bool) -> dict:
-        """TensorBoard tags and values: the losses' means over the minibatches (of M samples each); movavg's feed, mean
-        |r − 1| before clipping, over the last epoch and minibatch; policy/action_std: the action noise's mean std."""
-        mean, ratios = dict(zip(self.names, self.logged.mean(0).tolist(), strict=True)), self.ratios
-        return {
-            **{f"losses/{name}": mean[name] for name in ("policy_loss", "value_loss", "entropy")},
-            "losses/approx_kl": ((ratios - 1.0) - self.log_ratios).mean().item(),  # KL(old‖new), estimator k3
-            "losses/clipfrac": ((ratios - 1.0).abs() > clip_range).float().mean().item(),
-            "losses/ratio_deviation": (ratios[-1] - 1.0).abs().mean().item(),
-            "losses/ratio_deviation_last_minibatch": (ratios[-1, -self.minibatch_size:] - 1.0).abs().mean().item(),
-            **({"policy/action_std": mean["action_std"]} if continuous else {}),
-        }
-
-
 def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
     """1 − Var(target − predicted) / Var(target): 1 is a perfect critic, 0 no better than a constant."""
     target_var = target.var().item()

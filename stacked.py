@@ -167,7 +167,7 @@ class MemberLoss:
 
     def __call__(self, agent: StackedPolicy, obs, actions, old_logprobs, advantages, returns, clip_range: list,
                  vf_coef: float, ent_coef: float):
-        if clip_range is not self.clip_ranges:  # the members' ε_t, a tensor made once per update
+        if clip_range != self.clip_ranges:  # the members' ε_t, a tensor made once per update
             self.clip_ranges, self.clip_tensor = clip_range, torch.tensor(clip_range, device=agent.flat.device)
         loss, ratio, log_ratio, logged = self.loss(agent.params, agent.buffers, obs, actions, old_logprobs,
                                                    advantages, returns, self.clip_tensor, vf_coef, ent_coef)

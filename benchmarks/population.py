@@ -13,8 +13,8 @@ populations' vmapped loss through torch.compile); the compile time is in the tra
 iterations enough for it to be small beside them.
 
 For the largest population the time is split where it goes: the env steps (each member's vector env), the
-rollout's inference (the vmapped ActorCritic and the members' sampling), the update's loss and backward pass, the
-Adam step, and the rest (GAE, shuffling, logging, per-op overhead of the loop).
+rollout's inference (the vmapped ActorCritic), the update's loss and backward pass, the Adam step, and the rest
+(the members' sampling, GAE, shuffling, logging, per-op overhead of the loop).
 """
 
 from __future__ import annotations

@@ -12,6 +12,7 @@ import torch
 import torch.nn as nn
 
 import configuration
+import envs
 import population
 import ppo_clip
 import runs
@@ -66,14 +67,42 @@ def test_one_update_equals_the_single_run_update(env_id, settings, tmp_path):
         ppo_clip.ppo_update(single, ppo_clip.make_optimizer(single, args), single_buffer, advantages[:, columns],
                             returns[:, columns], clip_ranges[i], args)
         expected.append(single)
-    stats = ppo_clip.ppo_update(pop.policy, pop.optimizer, buffer, advantages, returns, clip_ranges, args, pop.loss,
-                                pop.make_minibatches, stacked.clip_member_grad_norms)
+    stats = pop.update(pop.policy, pop.optimizer, buffer, advantages, returns, clip_ranges, args, pop.loss)
     assert all(len(values) == len(members) for values in stats.values())  # each statistic, one per member
     for single, member, i in zip(expected, members, range(len(members)), strict=True):
         initial = dict(member.agent.named_parameters())
         assert not all(torch.equal(tensor, initial[name]) for name, tensor in single.named_parameters())  # it trained
         for name, tensor in single.named_parameters():
             torch.testing.assert_close(pop.policy.params[name][i], tensor, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_a_truncation_bootstraps_from_its_own_members_value_of_its_final_observation(tmp_path):
+    # CartPole with a time limit of 12 steps: envs truncate at different steps, so StackedPolicy.value gets the final
+    # observations of only some of the population's envs, and must put each one's V where its env is
+    device = torch.device("cpu")
+    members = [population.make_member(member_args("CartPole-v1", seed, max_episode_steps=12), tmp_path / str(seed),
+                                      None, device) for seed in (1, 2)]
+    for member in members:
+        member.next_obs = envs.obs_to_tensor(member.vec_env.reset(seed=member.args.seed)[0], device)
+    pop = population.Population(members, device)
+    steps, step = [], pop.envs.step
+
+    def recorded(actions):
+        stepped = step(actions)
+        steps.append((pop.envs.truncated.copy(), stepped[4]["final_obs"]))
+        return stepped
+
+    pop.envs.step = recorded
+    ppo_clip.collect_rollout(pop.envs, pop.policy, pop.buffer, torch.cat([m.next_obs for m in members]), 0, device)
+    per_member = members[0].args.num_envs
+    assert any(0 < len(truncated) < 2 * per_member for truncated, _ in steps)  # some envs truncated, not all
+    for t, (truncated, final_obs) in enumerate(steps):
+        expected = torch.zeros(2 * per_member)
+        for column in truncated:
+            with torch.no_grad():
+                expected[column] = members[column // per_member].agent.value(
+                    envs.obs_to_tensor(final_obs[column][None], device))[0]
+        torch.testing.assert_close(pop.buffer.final_values[t], expected, rtol=1e-5, atol=1e-6)
 
 
 def test_gradients_are_clipped_per_member():
