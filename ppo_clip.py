@@ -439,7 +439,7 @@ class Minibatches:
         obs = NatureCNN.scale(obs) if obs.dtype == torch.uint8 else obs
         self.samples = (obs, buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1), advantages.flatten(),
                         returns.flatten())
-        self.values, self.returns = buffer.values.flatten(), returns.flatten()  # for the critic's explained variance
+        self.values, self.returns = buffer.values.flatten(), self.samples[4]  # for the critic's explained variance
         self.batch_size, self.minibatch_size = len(obs), minibatch_size
         self.shuffled = [torch.empty_like(tensor) for tensor in self.samples]
 
@@ -527,8 +527,8 @@ def training_loop(args: Args, run, vec_env, agent, optimizer, schedule, buffer: 
     """The iterations from `start` (global_step, iteration, next_obs) to the budget, or to Ctrl-C. population.py
     runs its members through this loop too, with its own envs, agent, schedules, runs, loss and update hooks."""
     global_step, iteration, next_obs = start
-    batch_size = args.num_envs * args.num_steps
-    while iteration < num_iterations(args):
+    batch_size, iterations = args.num_envs * args.num_steps, num_iterations(args)
+    while iteration < iterations:
         iteration += 1
         # Rollout: n_envs × n_steps transitions with the current policy, which is π_θold for this update.
         next_obs, episodes = collect_rollout(vec_env, agent, buffer, next_obs, global_step, buffer.rewards.device,
@@ -553,9 +553,9 @@ def training_loop(args: Args, run, vec_env, agent, optimizer, schedule, buffer: 
         run.log(global_step, episodes, clip_range, learning_rate, stats)
         if run.stop_requested:
             break
-        if iteration < num_iterations(args):
+        if iteration < iterations:
             run.checkpoint_if_due(global_step, iteration, next_obs)
-    return run.finish(global_step, iteration, next_obs, finished=iteration >= num_iterations(args))
+    return run.finish(global_step, iteration, next_obs, finished=iteration >= iterations)
 
 
 def main(argv: list[str] | None = None) -> int:

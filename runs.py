@@ -317,6 +317,7 @@ class Run:
         self.train_seconds = checkpoint.get("train_seconds", 0.0) if checkpoint else 0.0
         self.progress = tqdm(total=total_steps, initial=self.global_step, unit="step", unit_scale=True,
                              dynamic_ncols=True, disable=not args.progress, desc=args.env_id)
+        # The session record (git, /proc/cpuinfo) before the clock starts: train_seconds times training only.
         earlier_sessions = [] if checkpoint is None else checkpoint.get(  # older checkpoints: one, not recorded
             "sessions", [{"from_step": 0, "to_step": self.global_step, "recorded": False}])
         self.sessions = [*earlier_sessions, session_record(args, device, self.global_step)]
