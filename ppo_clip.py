@@ -141,10 +141,12 @@ class NatureCNN(nn.Module):
         self.cnn.to(memory_format=torch.channels_last)
 
     @staticmethod
-    def scale(obs: torch.Tensor) -> torch.Tensor:
-        """uint8 frames to float32 in [0, 1], channels-last. Minibatches scales a whole rollout once, so that the
-        minibatches of its K epochs arrive as floats (one cast and divide per update, not one per minibatch)."""
-        return obs.contiguous(memory_format=torch.channels_last).float() / 255.0
+    def scale(obs: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+        """uint8 frames to float32 in [0, 1], channels-last: one pass (cast, divide and layout together), into `out`
+        if given (Minibatches reuses one minibatch of floats, so that the update allocates no frames)."""
+        if out is None:
+            out = torch.empty(obs.shape, device=obs.device, memory_format=torch.channels_last)
+        return torch.div(obs, 255.0, out=out)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         frames = self.scale(obs) if obs.dtype == torch.uint8 else obs
@@ -431,17 +433,19 @@ class UpdateStatistics:
 
 class Minibatches:
     """A rollout as one batch of samples (obs, actions, old log-probs, advantages, returns), one per env step, cut
-    into minibatches of size M after each epoch's shuffle. Frames are scaled to floats here, once, not in every
-    minibatch of every epoch. (population.py's MemberMinibatches: a member axis before the batch, a shuffle each.)"""
+    into minibatches of size M after each epoch's shuffle. Frames stay uint8 through the shuffle (a quarter of the
+    bytes to move) and each minibatch's are scaled into the same floats, so the update allocates no frames.
+    (population.py's MemberMinibatches: a member axis before the batch, a shuffle each.)"""
 
     def __init__(self, buffer: RolloutBuffer, advantages, returns, minibatch_size: int):
         obs = buffer.obs.flatten(0, 1)
-        obs = NatureCNN.scale(obs) if obs.dtype == torch.uint8 else obs
         self.samples = (obs, buffer.actions.flatten(0, 1), buffer.logprobs.flatten(0, 1), advantages.flatten(),
                         returns.flatten())
         self.values, self.returns = buffer.values.flatten(), self.samples[4]  # for the critic's explained variance
         self.batch_size, self.minibatch_size = len(obs), minibatch_size
         self.shuffled = [torch.empty_like(tensor) for tensor in self.samples]
+        self.frames = (torch.empty((minibatch_size, *obs.shape[1:]), device=obs.device,
+                                   memory_format=torch.channels_last) if obs.dtype == torch.uint8 else None)
 
     def shuffle(self) -> None:
         """A new random order, into the same memory every epoch: the minibatches are then slices, not gathers."""
@@ -457,7 +461,8 @@ class Minibatches:
     def __iter__(self):
         """(part, minibatch) of each minibatch: its slice, and its tensors."""
         for part in self.parts():
-            yield part, [tensor[part] for tensor in self.shuffled]
+            obs, *rest = (tensor[part] for tensor in self.shuffled)
+            yield part, [obs if self.frames is None else NatureCNN.scale(obs, out=self.frames), *rest]
 
     def statistics(self, epochs: int) -> UpdateStatistics:
         return UpdateStatistics(epochs, self.batch_size, self.minibatch_size, self.values.device)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from ppo_clip import LOGGED, ActorCritic, Args, RolloutBuffer, minibatch_loss, ppo_update
+from ppo_clip import LOGGED, ActorCritic, Args, Minibatches, NatureCNN, RolloutBuffer, minibatch_loss, ppo_update
 
 CONFIG = Args(minibatch_size=16, update_epochs=3, vf_coef=0.5, ent_coef=0.01, max_grad_norm=0.5)
 
@@ -98,10 +98,11 @@ def global_norm(agent) -> float:
     return torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in agent.parameters()])).item()
 
 
-def test_frames_scaled_once_per_update_train_as_frames_scaled_in_each_minibatch():
-    """ppo_update scales a pixel rollout's uint8 frames to floats once (NatureCNN.scale), not in each minibatch of
-    each epoch as the CNN does with the rollout's frames: the same floats in the same layout, so the same weights, bit
-    for bit, as an update whose every minibatch arrives as uint8 frames (the update before this one was faster)."""
+def test_minibatch_frames_scaled_into_one_buffer_train_as_frames_the_cnn_scales():
+    """ppo_update keeps a pixel rollout's frames uint8 through the shuffle and scales each minibatch's into one float
+    buffer, channels-last, reused by every minibatch of every epoch: the same floats in the same layout as the CNN's
+    own NatureCNN.scale of uint8 frames, so the same weights, bit for bit, as an update whose minibatches arrive as
+    bytes (aa15264's, which cast and divided each minibatch's frames into fresh tensors)."""
     obs_space = gym.spaces.Box(0, 255, (4, 64, 64), np.uint8)
     action_space = gym.spaces.Box(-1, 1, (3,), np.float32)
     config = dataclasses.replace(CONFIG, minibatch_size=8, update_epochs=2)
@@ -113,19 +114,38 @@ def test_frames_scaled_once_per_update_train_as_frames_scaled_in_each_minibatch(
         optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
         buffer = RolloutBuffer(4, 4, obs_space, action_space, "cpu")
         buffer.obs[:] = torch.randint(0, 256, buffer.obs.shape, dtype=torch.uint8)
+        buffer.obs[0, 0].view(-1)[:256] = torch.arange(256, dtype=torch.uint8)  # every byte value
         buffer.actions[:] = torch.randn(buffer.actions.shape)
         buffer.logprobs[:] = torch.randn(4, 4)
         advantages, returns = torch.randn(4, 4), torch.randn(4, 4)
 
         def loss(agent, obs, *args, as_frames=as_frames, **kwargs):
-            seen.append(obs.dtype)
+            seen.append((obs.dtype, obs.data_ptr(), obs.is_contiguous(memory_format=torch.channels_last)))
             if as_frames:  # back to the exact bytes (k/255 · 255 rounds to k): the CNN scales this minibatch itself
                 obs = (obs * 255.0).round().to(torch.uint8)
             return minibatch_loss(agent, obs, *args, **kwargs)
 
         stats = ppo_update(agent, optimizer, buffer, advantages, returns, 0.4, config, loss)
         results.append(([parameter.detach().clone() for parameter in agent.parameters()], stats))
-    assert set(seen) == {torch.float32}  # the update hands its loss floats
-    (scaled_once, stats_once), (per_minibatch, stats_per_minibatch) = results
-    assert all(torch.equal(a, b) for a, b in zip(scaled_once, per_minibatch, strict=True))
-    assert stats_once == stats_per_minibatch
+    assert len(seen) == 2 * config.update_epochs * 2  # two runs × epochs × minibatches
+    assert {dtype for dtype, _, _ in seen} == {torch.float32}  # the update hands its loss floats
+    assert all(channels_last for _, _, channels_last in seen)
+    assert len({pointer for _, pointer, _ in seen[:4]}) == 1  # one buffer for every minibatch of an update
+    (scaled_in_update, stats_in_update), (scaled_by_cnn, stats_by_cnn) = results
+    assert all(torch.equal(a, b) for a, b in zip(scaled_in_update, scaled_by_cnn, strict=True))
+    assert stats_in_update == stats_by_cnn
+
+
+def test_pixel_minibatches_keep_the_rollout_as_bytes():
+    """The shuffled rollout stays uint8 (a float copy of CarRacing's 4,096 frames would be 268 MB, and a shuffled one
+    as much again); only one minibatch of floats is held."""
+    obs_space = gym.spaces.Box(0, 255, (4, 64, 64), np.uint8)
+    buffer = RolloutBuffer(4, 4, obs_space, gym.spaces.Box(-1, 1, (3,), np.float32), "cpu")
+    minibatches = Minibatches(buffer, torch.zeros(4, 4), torch.zeros(4, 4), minibatch_size=8)
+    minibatches.shuffle()
+    assert minibatches.shuffled[0].dtype == torch.uint8 and minibatches.frames.shape == (8, 4, 64, 64)
+    (_, first), (_, second) = minibatches
+    assert first[0] is second[0] is minibatches.frames
+    assert torch.equal(second[0], NatureCNN.scale(minibatches.shuffled[0][8:]))
+    vector = RolloutBuffer(4, 4, gym.spaces.Box(-1, 1, (4,), np.float32), gym.spaces.Discrete(2), "cpu")
+    assert Minibatches(vector, torch.zeros(4, 4), torch.zeros(4, 4), minibatch_size=8).frames is None
