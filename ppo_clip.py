@@ -142,11 +142,10 @@ class NatureCNN(nn.Module):
 
     @staticmethod
     def scale(obs: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-        """uint8 frames to float32 in [0, 1], channels-last: one pass (cast, divide and layout together), into `out`
-        if given (Minibatches reuses one minibatch of floats, so that the update allocates no frames)."""
-        if out is None:
-            out = torch.empty(obs.shape, device=obs.device, memory_format=torch.channels_last)
-        return torch.div(obs, 255.0, out=out)
+        """uint8 frames to float32 in [0, 1], channels-last, into `out` if given (Minibatches reuses one minibatch
+        of floats, so that the update allocates no frames): a cast, then a divide in place."""
+        out = torch.empty(obs.shape, device=obs.device, memory_format=torch.channels_last) if out is None else out
+        return out.copy_(obs).div_(255.0)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         frames = self.scale(obs) if obs.dtype == torch.uint8 else obs
@@ -282,7 +281,10 @@ class RolloutBuffer:
             return torch.zeros((num_steps, num_envs, *shape), dtype=dtype, device=device)
 
         discrete = isinstance(action_space, gym.spaces.Discrete)
-        self.obs = zeros(*observation_space.shape, dtype=envs.obs_dtype(observation_space.dtype))
+        obs_dtype, shape = envs.obs_dtype(observation_space.dtype), observation_space.shape
+        # Frames (C, H, W) are held channels-last, H·W·C in memory, the CNN's layout: a minibatch's scale is one pass.
+        self.obs = (zeros(*shape[1:], shape[0], dtype=obs_dtype).permute(0, 1, 4, 2, 3) if len(shape) == 3
+                    else zeros(*shape, dtype=obs_dtype))
         self.actions = zeros(dtype=torch.long) if discrete else zeros(*action_space.shape)
         self.logprobs, self.rewards, self.dones, self.values, self.final_values = (zeros() for _ in range(5))
         self.last_values = torch.zeros(num_envs, device=device)  # V(s) of the observation after the last step

@@ -114,7 +114,7 @@ def test_minibatch_frames_scaled_into_one_buffer_train_as_frames_the_cnn_scales(
         optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
         buffer = RolloutBuffer(4, 4, obs_space, action_space, "cpu")
         buffer.obs[:] = torch.randint(0, 256, buffer.obs.shape, dtype=torch.uint8)
-        buffer.obs[0, 0].view(-1)[:256] = torch.arange(256, dtype=torch.uint8)  # every byte value
+        buffer.obs[0, 0, :, 0] = torch.arange(256, dtype=torch.uint8).view(4, 64)  # every byte value
         buffer.actions[:] = torch.randn(buffer.actions.shape)
         buffer.logprobs[:] = torch.randn(4, 4)
         advantages, returns = torch.randn(4, 4), torch.randn(4, 4)
@@ -136,14 +136,19 @@ def test_minibatch_frames_scaled_into_one_buffer_train_as_frames_the_cnn_scales(
     assert stats_in_update == stats_by_cnn
 
 
-def test_pixel_minibatches_keep_the_rollout_as_bytes():
-    """The shuffled rollout stays uint8 (a float copy of CarRacing's 4,096 frames would be 268 MB, and a shuffled one
-    as much again); only one minibatch of floats is held."""
+def test_pixel_minibatches_keep_the_rollout_as_bytes_channels_last():
+    """The rollout's frames are held channels-last and stay uint8 and channels-last through the shuffle (a float
+    copy of CarRacing's 4,096 frames would be 268 MB, and a shuffled one as much again); only one minibatch of floats
+    is held, in the same layout, so that scaling it is one contiguous pass."""
     obs_space = gym.spaces.Box(0, 255, (4, 64, 64), np.uint8)
     buffer = RolloutBuffer(4, 4, obs_space, gym.spaces.Box(-1, 1, (3,), np.float32), "cpu")
+    assert buffer.obs.shape == (4, 4, 4, 64, 64) and buffer.obs.stride()[2:] == (1, 64 * 4, 4)
+    buffer.obs[:] = torch.randint(0, 256, buffer.obs.shape, dtype=torch.uint8)
     minibatches = Minibatches(buffer, torch.zeros(4, 4), torch.zeros(4, 4), minibatch_size=8)
     minibatches.shuffle()
-    assert minibatches.shuffled[0].dtype == torch.uint8 and minibatches.frames.shape == (8, 4, 64, 64)
+    shuffled = minibatches.shuffled[0]
+    assert shuffled.dtype == torch.uint8 and shuffled.is_contiguous(memory_format=torch.channels_last)
+    assert minibatches.frames.shape == (8, 4, 64, 64)
     (_, first), (_, second) = minibatches
     assert first[0] is second[0] is minibatches.frames
     assert torch.equal(second[0], NatureCNN.scale(minibatches.shuffled[0][8:]))
