@@ -1,4 +1,5 @@
-"""Where a measurement was made: the commit, whether the tree was clean, the processor and the package versions.
+"""Where a measurement was made: the commit, whether the tree was clean, the processor and the kernels torch dispatches
+on it, and the package versions.
 
 Every script that saves a measurement (--json) stores this beside it, and tables.py prints one line per distinct
 machine and commit under the page's tables, so a reader sees whether they were measured together.
@@ -13,15 +14,19 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+import torch
+
 
 def context() -> dict:
-    """The measurement's commit ("dirty" when tracked files other than runs.OUTPUTS differ from it), processor and
-    versions."""
+    """The measurement's commit ("dirty" when tracked files other than runs.OUTPUTS differ from it), processor, the
+    kernels torch dispatches on it (AVX2, AVX512: machines of one model name can differ, and their kernels' speed
+    with them) and versions."""
     import runs
 
     revision = runs.source_revision()
     return {"commit": runs.git("rev-parse", "--short", "HEAD") or "unknown", "dirty": bool(revision["dirty"]),
-            "cpu": runs.cpu_model(), "cpu_count": os.cpu_count(), "versions": runs.package_versions()}
+            "cpu": runs.cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "cpu_count": os.cpu_count(), "versions": runs.package_versions()}
 
 
 def write(path: Path, measurement: dict) -> None:

@@ -233,16 +233,23 @@ def carracing_table(measurement: dict) -> str:
                       f"| EnvPool / gymnasium | {ratio_spread(gains)} |"])
 
 
+def machine_line(where: dict | None) -> str:
+    """A measurement's machine and commit, as the machines list names it (the kernels torch dispatched, where the
+    measurement recorded them: machines of one model name can differ in them)."""
+    if not where:
+        return "not recorded"
+    capability = f" ({where['cpu_capability']} kernels)" if "cpu_capability" in where else ""
+    changes = " with local changes" if where["dirty"] else ""
+    return (f"{where['cpu']}{capability}, {where['cpu_count']} cores, Python {where['versions']['python']}, torch "
+            f"{where['versions']['torch']}, commit {where['commit']}{changes}")
+
+
 def machines_list(named: dict[str, list[dict]]) -> str:
     """One line per machine and commit that made the page's measurements, with what it measured."""
     groups: dict[str, list[str]] = {}
     for name, measurements in named.items():
         for m in measurements:
-            where = m.get("machine")
-            key = (f"{where['cpu']}, {where['cpu_count']} cores, Python {where['versions']['python']}, torch "
-                   f"{where['versions']['torch']}, commit {where['commit']}" + (" with local changes" if where["dirty"]
-                                                                                 else "")
-                   if where else "not recorded")
+            key = machine_line(m.get("machine"))
             groups.setdefault(key, [])
             if name not in groups[key]:
                 groups[key].append(name)

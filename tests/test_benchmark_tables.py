@@ -83,7 +83,9 @@ def test_the_machines_list_names_each_machine_and_commit_once():
             "dirty": False}
     lines = tables.machines_list({"ours and SB3": [throughput("CartPole-v1", 2, [1.0], [1.0], machine=here)] * 2,
                                   "where the time goes": [{"machine": {**here, "dirty": True}}],
-                                  "many runs in one process": [{}]}).splitlines()
+                                  "many runs in one process": [{}],
+                                  "the update": [{"machine": {**here, "cpu_capability": "AVX512"}}]}).splitlines()
     assert lines == ["- AMD EPYC, 2 cores, Python 3.11.7, torch 2.13.0, commit abc1234: ours and SB3",
                      "- AMD EPYC, 2 cores, Python 3.11.7, torch 2.13.0, commit abc1234 with local changes: where the "
-                     "time goes", "- not recorded: many runs in one process"]
+                     "time goes", "- not recorded: many runs in one process",
+                     "- AMD EPYC (AVX512 kernels), 2 cores, Python 3.11.7, torch 2.13.0, commit abc1234: the update"]
