@@ -126,15 +126,20 @@ def cpu_model() -> str:
     return names[0] if names else platform.processor() or platform.machine() or "unknown"
 
 
+def processor() -> dict:
+    """The CPU, the instruction set torch dispatches its kernels for (machines of one model name can differ in it),
+    and the core count: what session records and benchmark measurements say of the machine."""
+    return {"cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_count": os.cpu_count()}
+
+
 def session_record(args, device: torch.device, global_step: int) -> dict:
     """How one session of a run (its start, or a resume) trained: the code (commit, and whether the tree was dirty),
     the machine (the CPU and the instruction set torch dispatches its kernels for: another CPU can take another kernel
     path, whose float32 results differ in the last digits) and the flags that change speed or numerics but not the
     run's settings. summary.json lists them, one per session, so a reader can check them (docs/runs.md)."""
     return {"from_step": global_step, "to_step": global_step, "train_seconds": 0.0, **source_revision(),
-            "cpu": cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(), "cpu_count": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(), "compile": args.compile, "vector_env": args.vector_env,
-            "device": str(device)}
+            **processor(), "torch_threads": torch.get_num_threads(), "compile": args.compile,
+            "vector_env": args.vector_env, "device": str(device)}
 
 
 def pack_bytes(data: bytes | None) -> torch.Tensor | None:

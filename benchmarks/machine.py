@@ -9,12 +9,9 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import subprocess
 import tempfile
 from pathlib import Path
-
-import torch
 
 
 def context() -> dict:
@@ -25,8 +22,7 @@ def context() -> dict:
 
     revision = runs.source_revision()
     return {"commit": runs.git("rev-parse", "--short", "HEAD") or "unknown", "dirty": bool(revision["dirty"]),
-            "cpu": runs.cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-            "cpu_count": os.cpu_count(), "versions": runs.package_versions()}
+            **runs.processor(), "versions": runs.package_versions()}
 
 
 def write(path: Path, measurement: dict) -> None:
