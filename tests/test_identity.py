@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import pytest
-import torch
 
 import runs
 from conftest import ROOT
@@ -27,7 +26,7 @@ CASES = {
 @pytest.mark.slow
 @pytest.mark.parametrize("name", CASES)
 def test_training_is_byte_identical_to_aa15264(name, tmp_path):
-    here = {"cpu": runs.cpu_model(), "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+    here = {key: runs.processor()[key] for key in MADE_ON}
     if here != MADE_ON:
         pytest.skip(f"made on {MADE_ON}, not {here}: float32 rounding may differ")
     out = tmp_path / name
