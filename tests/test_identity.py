@@ -26,7 +26,7 @@ CASES = {
 @pytest.mark.slow
 @pytest.mark.parametrize("name", CASES)
 def test_training_is_byte_identical_to_aa15264(name, tmp_path):
-    here = {key: runs.processor()[key] for key in MADE_ON}
+    here = {key: value for key, value in runs.processor().items() if key in MADE_ON}
     if here != MADE_ON:
         pytest.skip(f"made on {MADE_ON}, not {here}: float32 rounding may differ")
     out = tmp_path / name

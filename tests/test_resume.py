@@ -115,5 +115,5 @@ def test_a_checkpoint_written_at_aa15264_resumes_to_the_uninterrupted_run(name, 
     assert (run_dir / "episodes.csv").read_text().splitlines()[1:len(kept) + 1] == kept  # the saved part, as it was
     old, new = json.loads((run_dir / "summary.json").read_text())["sessions"]
     assert "commit" not in old and new["from_step"] == saved["global_step"]
-    if {key: runs.processor()[key] for key in OLD_MACHINE} == OLD_MACHINE:
+    if {key: value for key, value in runs.processor().items() if key in OLD_MACHINE} == OLD_MACHINE:
         assert_same_run(run_dir, tmp_path / "reference")  # on the CPU that made it: the uninterrupted run, exactly
